@@ -1,0 +1,61 @@
+"""brdffit: fit analytic BRDF models to gonioreflectometer data, with posteriors and a preview renderer.
+
+Importing brdffit turns on float64 in JAX (``jax_enable_x64``): fitting runs
+in float64.  float32 inputs stay float32 wherever they are used (the
+renderer and the float32 columns of the benchmark).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+
+def _enable_compilation_cache() -> None:
+    """Persistent XLA cache in the user's cache folder: a second CLI run skips compilation."""
+    if os.environ.get("BRDFFIT_NO_CACHE"):
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.environ.get("BRDFFIT_CACHE_DIR") or os.path.join(base, "brdffit", "jax")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_enable_compilation_cache()
+
+from .errors import BrdfError  # noqa: E402
+from .geometry import spherical_to_dir  # noqa: E402
+from .models import Model, Param, get_model, list_models, sum_of  # noqa: E402
+from .params import Layout, parse_assignments  # noqa: E402
+
+__version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # Heavy parts load on first use: `import brdffit` stays cheap for the CLI.
+    lazy = {
+        "fit": ("fitting", "fit"),
+        "FitResult": ("fitting", "FitResult"),
+        "SampleSet": ("samples", "SampleSet"),
+        "load_samples": ("io", "load_samples"),
+        "render": ("render", "render"),
+        "viewer": ("viewer", "viewer"),
+    }
+    if name in lazy:
+        import importlib
+
+        mod, attr = lazy[name]
+        return getattr(importlib.import_module(f".{mod}", __name__), attr)
+    raise AttributeError(f"module 'brdffit' has no attribute '{name}'")
+
+
+__all__ = ["BrdfError", "Layout", "Model", "Param", "get_model", "list_models", "parse_assignments",
+           "spherical_to_dir", "sum_of", "fit", "FitResult", "SampleSet", "load_samples", "render", "viewer"]

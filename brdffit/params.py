@@ -1,0 +1,126 @@
+"""Flat parameter vectors for optimizers and samplers, and parsing of ``NAME=VALUE``."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import BrdfError
+from .models import Model, as_param_arrays, get_model
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where each parameter of ``model`` lives in a flat vector, for ``n_channels`` colours.
+
+    Colour parameters take ``n_channels`` entries each, shape parameters one.
+    """
+
+    model: Model
+    n_channels: int = 1
+    channel_names: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not self.channel_names:
+            names = ("value",) if self.n_channels == 1 else tuple(str(i) for i in range(self.n_channels))
+            object.__setattr__(self, "channel_names", names)
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(self.n_channels if s.per_channel else 1 for s in self.model.params)
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        out = []
+        for s in self.model.params:
+            if s.per_channel and self.n_channels > 1:
+                out += [f"{s.name}[{c}]" for c in self.channel_names]
+            else:
+                out.append(s.name)
+        return tuple(out)
+
+    def _expand(self, attr) -> np.ndarray:
+        return np.concatenate([np.full(n, getattr(s, attr), float) for s, n in zip(self.model.params, self.sizes)])
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self._expand("lower")
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self._expand("upper")
+
+    @property
+    def default(self) -> np.ndarray:
+        return self._expand("default")
+
+    @property
+    def log_scale(self) -> np.ndarray:
+        return np.concatenate([np.full(n, s.log_scale) for s, n in zip(self.model.params, self.sizes)])
+
+    @property
+    def per_channel(self) -> np.ndarray:
+        return np.concatenate([np.full(n, s.per_channel) for s, n in zip(self.model.params, self.sizes)])
+
+    def unflatten(self, x) -> dict:
+        """Vector -> parameter dict (works on JAX tracers; colour params keep shape (C,))."""
+        out, i = {}, 0
+        for s, n in zip(self.model.params, self.sizes):
+            out[s.name] = x[i : i + n] if s.per_channel else x[i]
+            i += n
+        return out
+
+    def flatten(self, params: Mapping) -> np.ndarray:
+        parts = []
+        for s, n in zip(self.model.params, self.sizes):
+            v = np.asarray(params[s.name], float)
+            parts.append(np.broadcast_to(v, (n,)) if s.per_channel else np.reshape(v, (1,)))
+        return np.concatenate(parts)
+
+    def to_json(self, x) -> dict:
+        """Vector -> {name: float or list of floats per channel}."""
+        d = self.unflatten(np.asarray(x, float))
+        return {k: (np.asarray(v).tolist() if self.model.spec(k).per_channel and self.n_channels > 1
+                    else float(np.ravel(v)[0])) for k, v in d.items()}
+
+
+def parse_assignments(model: Model | str, items: Sequence[str], fill_defaults: bool = True) -> dict:
+    """Parse ``["kd=0.5,0.3,0.2", "roughness=0.3"]`` for ``model``, validating names and bounds."""
+    model = get_model(model)
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise BrdfError(f"parameter '{item}': expected NAME=VALUE")
+        if name in out:
+            raise BrdfError(f"parameter '{name}' is given twice")
+        spec = model.spec(name)
+        try:
+            vals = [float(t) for t in text.split(",")]
+        except ValueError:
+            raise BrdfError(f"parameter '{name}': '{text}' is not a number or comma list of numbers") from None
+        if len(vals) > 1 and not spec.per_channel:
+            raise BrdfError(f"parameter '{name}' of '{model.name}' is shared by all channels: give one number")
+        out[name] = vals[0] if len(vals) == 1 else vals
+    lens = {len(v) for v in out.values() if isinstance(v, list)}
+    if len(lens) > 1:
+        raise BrdfError(f"per-channel parameters have different channel counts: {sorted(lens)}")
+    out = as_param_arrays(model, out)
+    if fill_defaults:
+        for s in model.params:
+            out.setdefault(s.name, np.asarray(s.default))
+    return out
+
+
+def broadcast_channels(model: Model, params: Mapping, n_channels: int) -> dict:
+    """Give every colour parameter shape (n_channels,), keep shape parameters scalar."""
+    return {s.name: (jnp.broadcast_to(jnp.asarray(params[s.name]), (n_channels,)) if s.per_channel
+                     else jnp.asarray(params[s.name])) for s in model.params}

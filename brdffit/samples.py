@@ -1,0 +1,105 @@
+"""The in-memory sample set that every reader produces and the fitter takes."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from .errors import BrdfError
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampleSet:
+    """Measured (or synthetic) BRDF samples.
+
+    Attributes
+    ----------
+    wi, wo : (N, 3) float64
+        Unit directions in the local frame (normal z), toward light and viewer.
+    values : (N, C) float64
+        BRDF values in 1/sr, one column per channel.
+    sigma : (N, C) float64 or None
+        Per-sample 1-sigma uncertainty; None when unknown.
+    channels : tuple of C names (``("value",)``, ``("r", "g", "b")``, wavelengths...).
+    mask : (N, C) bool
+        True where a value is to be fitted (False marks missing samples).
+    weights : (N,) float64 or None
+        Extra per-sample weights, e.g. the solid-angle density of a MERL grid.
+    provenance : dict
+        Where the samples came from (file, format, geometry, ...).
+    """
+
+    wi: np.ndarray
+    wo: np.ndarray
+    values: np.ndarray
+    sigma: np.ndarray | None = None
+    channels: tuple[str, ...] = ("value",)
+    mask: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        wi = np.asarray(self.wi, np.float64)
+        wo = np.asarray(self.wo, np.float64)
+        values = np.asarray(self.values, np.float64)
+        if values.ndim == 1:
+            values = values[:, None]
+        n = values.shape[0]
+        if wi.shape != (n, 3) or wo.shape != (n, 3):
+            raise BrdfError(f"sample set: wi {wi.shape} and wo {wo.shape} must both be ({n}, 3)")
+        c = values.shape[1]
+        channels = tuple(self.channels)
+        if len(channels) != c:
+            channels = ("value",) if c == 1 else tuple(str(i) for i in range(c))
+        sigma = None if self.sigma is None else np.broadcast_to(np.asarray(self.sigma, np.float64), (n, c)).copy()
+        mask = np.ones((n, c), bool) if self.mask is None else np.broadcast_to(np.asarray(self.mask, bool), (n, c)).copy()
+        weights = None if self.weights is None else np.asarray(self.weights, np.float64).reshape(n)
+        for name, val in (("wi", wi), ("wo", wo), ("values", values), ("sigma", sigma), ("mask", mask),
+                          ("weights", weights)):
+            object.__setattr__(self, name, val)
+        object.__setattr__(self, "channels", channels)
+
+    @property
+    def n(self) -> int:
+        return self.values.shape[0]
+
+    @property
+    def n_channels(self) -> int:
+        return self.values.shape[1]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def angles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """theta_i, phi_i, theta_o, phi_o in radians."""
+        def sph(w):
+            return np.arccos(np.clip(w[:, 2], -1, 1)), np.arctan2(w[:, 1], w[:, 0])
+
+        ti, pi_ = sph(self.wi)
+        to, po = sph(self.wo)
+        return ti, pi_, to, po
+
+    @classmethod
+    def from_angles(cls, theta_i, phi_i, theta_o, phi_o, values, **kw) -> "SampleSet":
+        """Build from angles in radians."""
+        def d(t, p):
+            t, p = np.asarray(t, float), np.asarray(p, float)
+            st = np.sin(t)
+            return np.stack([st * np.cos(p), st * np.sin(p), np.cos(t)], -1)
+
+        return cls(d(theta_i, phi_i), d(theta_o, phi_o), values, **kw)
+
+    def subset(self, index) -> "SampleSet":
+        """Rows ``index`` (a slice, an index array or a boolean mask)."""
+        return dataclasses.replace(
+            self, wi=self.wi[index], wo=self.wo[index], values=self.values[index],
+            sigma=None if self.sigma is None else self.sigma[index], mask=self.mask[index],
+            weights=None if self.weights is None else self.weights[index])
+
+    def select_channels(self, idx) -> "SampleSet":
+        idx = np.atleast_1d(idx)
+        return dataclasses.replace(
+            self, values=self.values[:, idx], sigma=None if self.sigma is None else self.sigma[:, idx],
+            mask=self.mask[:, idx], channels=tuple(self.channels[i] for i in idx))

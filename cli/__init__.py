@@ -1,0 +1,1 @@
+"""Command-line front end of brdffit (the library never imports this package)."""
