@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jax.scipy.special import erfc
 
 from .geometry import Local
-from .safe import safe_div, safe_exp_neg, safe_sqrt, tiny
+from .safe import safe_exp_neg, safe_sqrt, tiny
 
 SQRT_PI = math.sqrt(math.pi)
 
@@ -46,8 +46,9 @@ def ggx_v(g: Local, ax, ay):
 
 def beckmann_d(g: Local, ax, ay):
     """Anisotropic Beckmann normal distribution D(h)."""
-    e = ((g.hx / ax) ** 2 + (g.hy / ay) ** 2) / g.hz**2
-    return safe_exp_neg(e) / (math.pi * ax * ay * g.hz**4)
+    w = 1.0 / g.hz**2  # split 1 / hz^4 so that no squared denominator underflows (see safe.py)
+    e = ((g.hx / ax) ** 2 + (g.hy / ay) ** 2) * w
+    return safe_exp_neg(e) * w * w / (math.pi * ax * ay)
 
 
 def beckmann_lambda(x, y, cos, ax, ay):
@@ -85,5 +86,7 @@ def ggx_d_isotropic_remapped(g: Local, roughness):
     the cancellation that makes it 0 in float32 for alpha^2 < 1e-7.
     """
     a2 = roughness**4
-    t = (g.hx**2 + g.hy**2) + g.hz**2 * a2
-    return safe_div(a2, math.pi * t * t)
+    # q = ((n.h)^2 (a2 - 1) + 1) / a2; a product with 1 / a2 rather than a quotient by a2, so that
+    # the backward pass never divides a large cotangent by a2^2 (which overflows float32).
+    q = (g.hx**2 + g.hy**2) * (1.0 / a2) + g.hz**2
+    return 1.0 / (math.pi * a2 * q * q)

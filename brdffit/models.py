@@ -144,6 +144,7 @@ def lambert(p, g):
     "oren_nayar",
     [_albedo(), Param("sigma", 0.0, math.pi / 2, 0.3, unit="rad", doc="std. dev. of facet slope angle")],
     "Oren and Nayar 1994, 'Generalization of Lambert's reflectance model', SIGGRAPH, eq. 30 (qualitative model)",
+    energy_conserving=False,
 )
 def oren_nayar(p, g):
     """Rough diffuse (V-cavities): albedo/pi (A + B max(0, cos(phi_i - phi_o)) sin(a) tan(b)).
@@ -152,6 +153,7 @@ def oren_nayar(p, g):
     A = 1 - 0.5 s2 / (s2 + 0.33), B = 0.45 s2 / (s2 + 0.09).
     Written without angles: cos(dphi) sin(a) tan(b) = (xi xo + yi yo) / max(cos_i, cos_o),
     which is exact and free of the singularities of acos and tan at theta = 0.
+    Not strictly energy-conserving: its albedo reaches about 1.007 at grazing view (measured in the tests).
     """
     s2 = p["sigma"] ** 2
     a = 1.0 - 0.5 * s2 / (s2 + 0.33)
@@ -296,6 +298,10 @@ def _ward_exponent(g, ax, ay):
     return safe_exp_neg(((g.hx / ax) ** 2 + (g.hy / ay) ** 2) / g.hz**2)
 
 
+def _inv_sq(x):
+    return 1.0 / (x * x)
+
+
 _WARD_CITE = "Ward 1992, 'Measuring and modeling anisotropic reflection', SIGGRAPH, eq. 5 (anisotropic), eq. 4 (isotropic)"
 
 
@@ -331,7 +337,8 @@ def ward_gmd(p, g):
     With the unit half vector this is ks exp(...) / (4 pi ax ay (h.wo)^2 (h.n)^4).
     """
     ax, ay = p["alpha_x"], p["alpha_y"]
-    lobe = _ward_exponent(g, ax, ay) / (4.0 * math.pi * ax * ay * g.hdot**2 * g.hz**4)
+    # 1 / (hdot^2 hz^4) as three factors: no squared denominator underflows in float32 (safe.py)
+    lobe = _ward_exponent(g, ax, ay) * _inv_sq(g.hdot) * _inv_sq(g.hz) * _inv_sq(g.hz) / (4.0 * math.pi * ax * ay)
     return p["kd"] * INV_PI + p["ks"] * lobe
 
 

@@ -1,5 +1,9 @@
 """Safe math: the one place for numerical guards.
 
+A second rule: no denominator may fall below ~1e-19, because the derivative of
+1/y forms 1/y^2, which overflows float32 there and turns 0 * inf into NaN.
+Long products in denominators (``a hz^4``) are therefore split into factors.
+
 Every guard uses the "double-where" pattern: the unsafe operation is fed a
 harmless substitute where the mask is false, and the result is selected with
 a second ``where``.  A single ``where`` is not enough in JAX, because the
@@ -17,7 +21,7 @@ COS_EPS = 1e-12
 
 def tiny(x):
     """A small positive number that is representable and harmless in x's dtype."""
-    return jnp.finfo(jnp.result_type(x, jnp.float32)).tiny ** 0.5
+    return float(jnp.finfo(jnp.result_type(x, jnp.float32)).tiny) ** 0.5
 
 
 def safe_sqrt(x):
@@ -27,8 +31,11 @@ def safe_sqrt(x):
 
 
 def safe_div(a, b, fallback=0.0):
-    """a / b where b != 0, ``fallback`` elsewhere, with finite gradients."""
-    ok = b != 0
+    """a / b where |b| > tiny, ``fallback`` elsewhere, with finite gradients.
+
+    The threshold keeps b^2 (which the reciprocal's derivative forms) representable.
+    """
+    ok = jnp.abs(b) > tiny(b)
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), fallback)
 
 

@@ -1,0 +1,70 @@
+"""Atomic output files: a reader never sees half a file, a failed write leaves nothing.
+
+Every writer in brdffit (CSV, MERL, JSON, PNG, EXR) writes to a temporary file
+in the destination folder and renames it over the destination with
+``os.replace``, which is atomic on POSIX and Windows when both lie on one file
+system.  On any error the temporary file is removed and the destination is
+left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success it is renamed to ``path``.
+
+    For libraries that want a file name rather than a file object (Pillow,
+    OpenEXR).  The temporary name ends with the destination's suffix, so that a
+    writer choosing its format by extension chooses the right one.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "w", encoding: str | None = "utf-8", newline: str | None = "\n"):
+    """Open a temporary file beside ``path`` for writing; rename it to ``path`` on success.
+
+    ``mode`` is ``"w"`` (text, UTF-8, ``\\n`` line ends) or ``"wb"``.  The data
+    is flushed and synced to disk before the rename.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_write: mode must be 'w' or 'wb', not {mode!r}")
+    kw = {} if "b" in mode else {"encoding": encoding, "newline": newline}
+    with atomic_path(path) as tmp:
+        with open(tmp, mode, **kw) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_write(path, "wb") as f:
+        f.write(data)
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (UTF-8, ``\\n`` line ends)."""
+    with atomic_write(path, "w") as f:
+        f.write(text)
