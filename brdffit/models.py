@@ -12,6 +12,7 @@ axis is the colour channel; shape parameters are shared by all channels.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, Mapping
 
@@ -55,6 +56,8 @@ class Model:
     reciprocal: bool = True
     energy_conserving: bool = True
     anisotropic: bool = False
+    #: f is affine in every colour parameter (lets the fitter solve them exactly: variable projection)
+    linear_colour: bool = True
 
     @property
     def param_names(self) -> tuple[str, ...]:
@@ -279,7 +282,7 @@ def _microfacet_model(name, d, v, conductor, cite):
         f"Anisotropic {dist} microfacet BRDF: kd/pi + D(h) G2(wi, wo) F(h.wo) / (4 (n.wi)(n.wo)),\n"
         f"with the height-correlated Smith G2 of Heitz 2014 and {fr}."
     )
-    return model(name, params, cite, anisotropic=True)(fn)
+    return model(name, params, cite, anisotropic=True, linear_colour=not conductor)(fn)
 
 
 _HEITZ = "Heitz 2014, 'Understanding the masking-shadowing function in microfacet-based BRDFs', JCGT, eq. 99"
@@ -350,6 +353,7 @@ def ward_gmd(p, g):
      Param("nv", 0.0, 1e4, 100.0, doc="Phong exponent along the bitangent", log_scale=True)],
     "Ashikhmin and Shirley 2000, 'An anisotropic Phong BRDF model', JGT, eq. 4 (specular) and eq. 5 (diffuse)",
     anisotropic=True,
+    linear_colour=False,
 )
 def ashikhmin_shirley(p, g):
     """Anisotropic Phong with Fresnel and an energy-coupled diffuse term.
@@ -397,6 +401,7 @@ def sum_of(*lobes: Model) -> Model:
         reciprocal=all(m.reciprocal for m in lobes),
         energy_conserving=False,
         anisotropic=any(m.anisotropic for m in lobes),
+        linear_colour=all(m.linear_colour for m in lobes),
     )
 
 
@@ -404,7 +409,12 @@ def get_model(name: str | Model) -> Model:
     """The model called ``name``; ``a+b+c`` builds a sum of lobes."""
     if isinstance(name, Model):
         return name
-    name = name.strip()
+    return _get_model(name.strip())
+
+
+@functools.lru_cache(maxsize=None)
+def _get_model(name: str) -> Model:
+    # cached: the same sum is the same object, so jitted functions keyed on it are reused
     if name in _REGISTRY:
         return _REGISTRY[name]
     parts = [s.strip() for s in name.split("+")]

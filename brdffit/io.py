@@ -1,0 +1,635 @@
+"""Reading and writing BRDF samples: CSV, MERL binary and ASTM E1392 text.
+
+Every reader returns one :class:`~brdffit.samples.SampleSet` and rejects bad
+input with a :class:`~brdffit.errors.BrdfError` whose one-line message names
+the file, the line or column, and what is wrong.  Readers validate once, here
+at the edge; the fitter trusts what they return.  Writers are atomic
+(:mod:`brdffit.atomic`).
+
+Formats
+-------
+CSV (the format of ``brdffit fit`` and ``brdffit generate``)
+    A header row, then one row per sample.  Columns ``theta_i, phi_i,
+    theta_o, phi_o`` in degrees (radians with ``radians=True``); one or more
+    value columns in 1/sr (``value`` for one channel, or names such as
+    ``r, g, b`` or wavelengths, in the order of the channels of per-channel
+    parameters); optional standard deviations ``sigma`` (every channel) or
+    ``sigma_<column>`` (one per value column).  Lines starting with ``#``
+    are comments.
+MERL binary (``.binary``)
+    Matusik, Pfister, Brand, McMillan 2003, "A data-driven reflectance
+    model", SIGGRAPH; laid out as the reference reader ``BRDFRead.cpp`` reads
+    it: three int32 (90, 90, 180), then three planes of 1,458,000 float64 (all
+    R, then G, then B), scaled by 1/1500, 1.15/1500, 1.66/1500.  The flat index
+    is ``phi_d + 180 (theta_d + 90 theta_h)`` in the half/difference angles of
+    Rusinkiewicz 1998, "A new change of variables for efficient BRDF
+    representation", EGWR.  Negative values mark missing samples.
+ASTM E1392 text (``.astm``, ``.txt``; the Cornell measurement format)
+    ASTM E1392-96, "Standard practice for angle resolved optical scatter
+    measurements on specular or diffuse surfaces": header lines
+    ``KEYWORD value``, among them ``NUM_POINTS n`` and ``VARS theta_i,phi_i,
+    theta_s,phi_s,<channels...>`` naming the columns, then comma-separated
+    rows.  Angles in radians, as the Cornell files and libbsdf's reader have
+    them (``radians=False`` for files in degrees).
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import math
+import os
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write
+from .errors import BrdfError
+from .samples import SampleSet
+
+ANGLES = ("theta_i", "phi_i", "theta_o", "phi_o")
+
+
+class NegativeValuesWarning(UserWarning):
+    """Some BRDF values are negative: legal (noise around 0), kept as data, counted in the message."""
+
+
+# --- text tables shared by CSV and ASTM ---------------------------------------
+#: The first line that is neither blank nor a comment.
+_CONTENT = re.compile(r"^[ \t]*[^#\s]", re.M)
+
+
+def _read_text(path) -> str:
+    name = os.fspath(path)
+    data = Path(path).read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise BrdfError(f"{name}, line {line}: not UTF-8 text (byte {e.start} is 0x{data[e.start]:02x})") from None
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    if not text.strip():
+        raise BrdfError(f"{name}: the file is empty")
+    return text
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return "_" not in cell  # float() takes '1_000'; numpy does not, nor do we
+
+
+def _data_lines(body: str, first_line: int):
+    """(line number, text) of the rows of ``body``: blank and comment lines skipped, ``#...`` cut."""
+    for k, raw in enumerate(body.split("\n")):
+        text = raw.split("#", 1)[0].strip()
+        if text:
+            yield first_line + k, text
+
+
+def _parse_rows(name: str, body: str, first_line: int, columns: list[str]) -> np.ndarray:
+    """The numbers of ``body`` as an (n, len(columns)) array.
+
+    Fast path: numpy's C parser on the whole text.  When it refuses (or finds a
+    different cell count), a line-by-line pass names the first bad line; it
+    also reads the files numpy refuses but we accept (lines of blanks).
+    """
+    if not _CONTENT.search(body):
+        raise BrdfError(f"{name}: no samples after the header (line {first_line - 1})")
+    try:
+        arr = np.loadtxt(io.StringIO(body), delimiter=",", comments="#", ndmin=2, dtype=np.float64)
+    except ValueError as e:
+        arr, reason = None, str(e)
+    else:
+        reason = f"{arr.shape[1]} columns"
+    if arr is not None and arr.shape[1] == len(columns):
+        return arr
+    rows = []
+    for line, text in _data_lines(body, first_line):
+        cells = [c.strip() for c in text.split(",")]
+        if len(cells) != len(columns):
+            raise BrdfError(f"{name}, line {line}: expected {len(columns)} cells, found {len(cells)}")
+        for col, cell in zip(columns, cells):
+            if not cell:
+                raise BrdfError(f"{name}, line {line}, column '{col}': the cell is empty")
+            if not _is_number(cell):
+                raise BrdfError(f"{name}, line {line}, column '{col}': '{cell}' is not a number")
+        rows.append([float(c) for c in cells])
+    if not rows:  # pragma: no cover - _CONTENT found a row above
+        raise BrdfError(f"{name}: no samples ({reason})")
+    return np.array(rows, dtype=np.float64)
+
+
+def _line_of_row(body: str, first_line: int, row: int) -> int:
+    """The line number of data row ``row`` (only computed for an error message)."""
+    for r, (line, _) in enumerate(_data_lines(body, first_line)):
+        if r == row:
+            return line
+    return first_line  # pragma: no cover
+
+
+def _columns(name: str, names: list[str], line: int, aliases=None):
+    """Check a header: angle columns, value columns, sigma columns.
+
+    Returns (index of each of ANGLES, indices of the value columns, indices of
+    their sigma columns or None).
+    """
+    aliases = aliases or {}
+    seen = {}
+    for k, col in enumerate(names):
+        if not col:
+            raise BrdfError(f"{name}, line {line}: column {k + 1} has no name")
+        key = aliases.get(col, col)
+        if key in seen:
+            raise BrdfError(f"{name}, line {line}: column '{col}' appears twice (columns {seen[key] + 1} and {k + 1})")
+        seen[key] = k
+    shown = {v: k for k, v in aliases.items()}
+    for a in ANGLES:
+        if a not in seen:
+            raise BrdfError(f"{name}: column '{shown.get(a, a)}' is missing (line {line} has: {', '.join(names)})")
+    values = [k for k, c in enumerate(names) if aliases.get(c, c) not in ANGLES and not c.startswith("sigma")]
+    if not values:
+        raise BrdfError(f"{name}, line {line}: no value column (expected 'value', or channel names such as r, g, b)")
+    value_names = [names[k] for k in values]
+    sigmas = {c: k for k, c in enumerate(names) if c.startswith("sigma")}
+    if not sigmas:
+        return [seen[a] for a in ANGLES], values, None
+    if "sigma" in sigmas:
+        other = sorted(set(sigmas) - {"sigma"})
+        if other:
+            raise BrdfError(f"{name}, line {line}: columns 'sigma' and '{other[0]}' are both given (use one form)")
+        return [seen[a] for a in ANGLES], values, [sigmas["sigma"]] * len(values)
+    for c in sigmas:
+        if c[len("sigma_"):] not in value_names or not c.startswith("sigma_"):
+            raise BrdfError(f"{name}, line {line}: column '{c}' is the sigma of no value column "
+                            f"(value columns: {', '.join(value_names)})")
+    for v in value_names:
+        if f"sigma_{v}" not in sigmas:
+            raise BrdfError(f"{name}: column 'sigma_{v}' is missing (line {line} gives sigma for some channels: "
+                            "give it for every channel, or one column 'sigma')")
+    return [seen[a] for a in ANGLES], values, [sigmas[f"sigma_{v}"] for v in value_names]
+
+
+def _to_samples(name, fmt, names, arr, line_of, radians, angle_idx, value_idx, sigma_idx, provenance) -> SampleSet:
+    """Validate a numeric table and build the sample set (angles in degrees unless ``radians``)."""
+    def where(row, col):
+        return f"{name}, line {line_of(row)}, column '{names[col]}'"
+
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        row, col = divmod(int(np.flatnonzero(bad)[0]), arr.shape[1])
+        raise BrdfError(f"{where(row, col)}: {arr[row, col]} is not a finite number")
+    unit = "radians" if radians else "degrees"
+    horizon, half_turn, full_turn = (math.pi / 2, math.pi, 2 * math.pi) if radians else (90.0, 180.0, 360.0)
+    shown = "[0, pi/2] radians" if radians else "[0, 90] degrees"
+    thetas, phis = (angle_idx[0], angle_idx[2]), (angle_idx[1], angle_idx[3])
+    for col in thetas:
+        t = arr[:, col]
+        row = _first(t < 0)
+        if row is not None:
+            raise BrdfError(f"{where(row, col)}: theta {t[row]:g} is negative (theta lies in {shown})")
+        row = _first(t > half_turn)
+        if row is not None:
+            hint = " (the file looks like degrees: read it without --radians)" if radians else ""
+            raise BrdfError(f"{where(row, col)}: theta {t[row]:g} is out of range (theta lies in {shown}){hint}")
+    for col in phis:
+        p = arr[:, col]
+        row = _first(np.abs(p) > full_turn)
+        if row is not None:
+            bound = "2 pi" if radians else "360"
+            raise BrdfError(f"{where(row, col)}: phi {p[row]:g} is outside [-{bound}, {bound}] {unit}")
+    if not radians:
+        tmax = max(float(arr[:, c].max()) for c in thetas)
+        pmax = max(float(np.abs(arr[:, c]).max()) for c in phis)
+        if 0 < tmax <= math.pi / 2 + 1e-6 and pmax <= 2 * math.pi + 1e-6:
+            col = max(thetas, key=lambda c: arr[:, c].max())
+            raise BrdfError(f"{name}, column '{names[col]}': every theta is at most {tmax:.4g} and every phi at most "
+                            f"{pmax:.4g}: the angles look like radians (read with --radians, radians=True)")
+    for col in thetas:
+        t = arr[:, col]
+        row = _first(t > horizon * (1 + 1e-8))  # a hair over, from rounding, is the horizon
+        if row is not None:
+            raise BrdfError(f"{where(row, col)}: theta {t[row]:g} {unit} is below the horizon (theta lies in {shown})")
+    sigma = None
+    if sigma_idx is not None:
+        sigma = arr[:, sigma_idx]
+        bad = ~(sigma > 0)
+        if bad.any():
+            row, k = divmod(int(np.flatnonzero(bad)[0]), sigma.shape[1])
+            raise BrdfError(f"{where(row, sigma_idx[k])}: sigma must be positive, found {sigma[row, k]:g}")
+    values = arr[:, value_idx]
+    _warn_negative(name, values)
+    scale = 1.0 if radians else math.pi / 180.0
+    ti, pi_, to, po = (arr[:, c] * scale for c in angle_idx)
+    ti, to = np.minimum(ti, math.pi / 2), np.minimum(to, math.pi / 2)
+    return SampleSet.from_angles(ti, pi_, to, po, values, sigma=sigma, channels=tuple(names[k] for k in value_idx),
+                                 provenance={"file": name, "format": fmt, "radians": radians, "rows": len(arr),
+                                             **provenance})
+
+
+def _first(mask) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def _warn_negative(name, values):
+    count = int(np.count_nonzero(values < 0))
+    if count:
+        warnings.warn(NegativeValuesWarning(f"{name}: {count} negative value{'s' if count > 1 else ''} "
+                                            "(noise around 0?) kept as data"), stacklevel=4)
+
+
+# --- CSV ---------------------------------------------------------------------
+def read_csv(path, radians: bool = False) -> SampleSet:
+    """Read a CSV sample file (see the module docstring for the format).
+
+    Raises :class:`BrdfError` naming the file and line or column for: an empty
+    file, a missing or duplicated column, a row with the wrong number of cells,
+    a cell that is not a number, NaN or infinity, angles out of range or below
+    the horizon, angles that look like radians in a degrees file, sigma <= 0.
+    Negative values are kept and counted in a :class:`NegativeValuesWarning`.
+    """
+    name = os.fspath(path)
+    text = _read_text(path)
+    m = _CONTENT.search(text)
+    if not m:
+        raise BrdfError(f"{name}: no header row (the file has only comments)")
+    line = text.count("\n", 0, m.start()) + 1
+    end = text.find("\n", m.start())
+    header, body = (text[m.start():], "") if end < 0 else (text[m.start():end], text[end + 1:])
+    names = [c.strip().strip('"').strip() for c in header.split(",")]
+    if all(_is_number(c) for c in names):
+        raise BrdfError(f"{name}, line {line}: the first row holds numbers, not column names "
+                        f"(expected a header such as {', '.join(ANGLES)}, value)")
+    angle_idx, value_idx, sigma_idx = _columns(name, names, line)
+    arr = _parse_rows(name, body, line + 1, names)
+    return _to_samples(name, "csv", names, arr, lambda r: _line_of_row(body, line + 1, r), radians,
+                       angle_idx, value_idx, sigma_idx, {})
+
+
+def _dir_angles(w) -> tuple[np.ndarray, np.ndarray]:
+    """theta, phi in radians; theta from atan2, accurate near the normal too."""
+    return np.arctan2(np.hypot(w[:, 0], w[:, 1]), w[:, 2]), np.arctan2(w[:, 1], w[:, 0])
+
+
+def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 9, comments=()) -> int:
+    """Write ``samples`` as CSV, atomically; return the number of rows written.
+
+    Angles in degrees (radians with ``radians=True``), every number with
+    ``digits`` significant digits (17 is lossless).  Sigma columns are written
+    when the set has sigmas: ``sigma`` for one channel, ``sigma_<channel>``
+    for several.  CSV has no mask: rows masked in any channel are left out, and
+    a comment line says how many.  ``comments`` are written first as ``#`` lines.
+    """
+    for c in samples.channels:
+        if not c or c in ANGLES or c.startswith("sigma") or any(ch in c for ch in ',#"\n') or c != c.strip():
+            raise BrdfError(f"write_csv: channel name '{c}' cannot be a CSV column name")
+    if not (isinstance(digits, (int, np.integer)) and 1 <= digits <= 17):
+        raise BrdfError(f"write_csv: digits = {digits}: a whole number in [1, 17]")
+    keep = samples.mask.all(axis=1)
+    s = samples if keep.all() else samples.subset(keep)
+    ti, pi_ = _dir_angles(s.wi)
+    to, po = _dir_angles(s.wo)
+    cols = [ti, pi_, to, po]
+    if not radians:
+        cols = [np.degrees(c) for c in cols]
+    names = list(ANGLES) + list(s.channels)
+    cols += list(s.values.T)
+    if s.sigma is not None:
+        names += ["sigma"] if s.n_channels == 1 else [f"sigma_{c}" for c in s.channels]
+        cols += list(s.sigma.T)
+    table = np.column_stack(cols)
+    lines = [f"# {c}" for c in comments]
+    if s.n < samples.n:
+        lines.append(f"# {samples.n - s.n} masked rows left out")
+    fmt = ",".join([f"%.{digits}g"] * len(names)) + "\n"
+    with atomic_write(path) as f:
+        f.write("".join(line + "\n" for line in lines) + ",".join(names) + "\n")
+        for start in range(0, len(table), 100_000):
+            block = table[start:start + 100_000]
+            f.write((fmt * len(block)) % tuple(block.ravel().tolist()))
+    return s.n
+
+
+# --- ASTM E1392 ----------------------------------------------------------------
+_ASTM_ALIASES = {"theta_s": "theta_o", "phi_s": "phi_o"}
+
+
+def read_astm(path, radians: bool = True) -> SampleSet:
+    """Read an ASTM E1392 text file (the Cornell gonioreflectometer format).
+
+    Header lines ``KEYWORD value`` up to the line ``VARS theta_i,phi_i,
+    theta_s,phi_s,<channels...>``; ``NUM_POINTS`` is checked against the rows.
+    Channel names are the VARS names (``R,G,B``, ``X,Y,Z``, ``450nm``...).
+    The header keywords go to ``provenance["header"]``.  Rows are validated as
+    CSV rows are; angles are in radians unless ``radians=False``.
+    """
+    name = os.fspath(path)
+    text = _read_text(path)
+    lines = text.split("\n")
+    header, num_points, vars_at = {}, None, None
+    for k, raw in enumerate(lines):
+        s = raw.strip()
+        if not s or s.startswith("#"):
+            continue
+        key, _, rest = s.partition(" ") if " " in s else s.partition("\t")
+        rest = rest.strip()
+        if key == "VARS":
+            vars_at = k
+            break
+        if _is_number(s.split(",")[0]):
+            raise BrdfError(f"{name}, line {k + 1}: a data row before the VARS line (ASTM E1392 names the "
+                            "columns first, as 'VARS theta_i,phi_i,theta_s,phi_s,...')")
+        if key == "NUM_POINTS":
+            if not rest.isdigit():
+                raise BrdfError(f"{name}, line {k + 1}: NUM_POINTS '{rest}' is not a whole number")
+            num_points = int(rest)
+        header[key] = rest
+    if vars_at is None:
+        raise BrdfError(f"{name}: no VARS line (ASTM E1392 names the columns as 'VARS theta_i,phi_i,theta_s,phi_s,...')")
+    line = vars_at + 1
+    names = [c.strip() for c in re.split(r"[,\s]+", lines[vars_at].strip()[4:].strip())]
+    angle_idx, value_idx, sigma_idx = _columns(name, names, line, _ASTM_ALIASES)
+    body = "\n".join(lines[vars_at + 1:])
+    arr = _parse_rows(name, body, line + 1, names)
+    if num_points is not None and num_points != len(arr):
+        raise BrdfError(f"{name}: NUM_POINTS says {num_points} but {len(arr)} data rows follow the VARS line (line {line})")
+    return _to_samples(name, "astm", names, arr, lambda r: _line_of_row(body, line + 1, r), radians,
+                       angle_idx, value_idx, sigma_idx, {"header": header})
+
+
+# --- MERL ----------------------------------------------------------------------
+#: Bins of theta_h, theta_d, phi_d (phi_d over [0, pi): reciprocity folds the other half onto it).
+MERL_SHAPE = (90, 90, 180)
+MERL_SIZE = 90 * 90 * 180
+#: Scale of the R, G, B planes (BRDFRead.cpp: RED_SCALE, GREEN_SCALE, BLUE_SCALE).
+MERL_SCALE = np.array([1.0 / 1500.0, 1.15 / 1500.0, 1.66 / 1500.0])
+MERL_BYTES = 12 + 3 * MERL_SIZE * 8
+MERL_CHANNELS = ("r", "g", "b")
+
+
+def half_diff(wi, wo):
+    """Half and difference angles (theta_h, phi_h, theta_d, phi_d) of direction pairs (..., 3).
+
+    Rusinkiewicz 1998: h = normalize(wi + wo); d is wi in the frame where h is
+    the normal, d = rot_y(-theta_h) rot_z(-phi_h) wi (BRDFRead.cpp's
+    ``std_coords_to_half_diff_coords``).  Polar angles use atan2, which stays
+    accurate near the normal where acos does not.
+    """
+    wi, wo = np.asarray(wi, np.float64), np.asarray(wo, np.float64)
+    h = wi + wo
+    h = h / np.linalg.norm(h, axis=-1, keepdims=True)
+    theta_h = np.arctan2(np.hypot(h[..., 0], h[..., 1]), h[..., 2])
+    phi_h = np.arctan2(h[..., 1], h[..., 0])
+    x, y, z = wi[..., 0], wi[..., 1], wi[..., 2]
+    c, s = np.cos(phi_h), np.sin(phi_h)
+    x, y = c * x + s * y, c * y - s * x  # rot_z(-phi_h)
+    c, s = np.cos(theta_h), np.sin(theta_h)
+    x, z = c * x - s * z, c * z + s * x  # rot_y(-theta_h)
+    return theta_h, phi_h, np.arctan2(np.hypot(x, y), z), np.arctan2(y, x)
+
+
+def from_half_diff(theta_h, phi_h, theta_d, phi_d):
+    """Directions (wi, wo), each (..., 3), from half and difference angles: the inverse of :func:`half_diff`.
+
+    wo is d turned by pi about h: its difference azimuth is phi_d + pi.
+    """
+    theta_h, phi_h, theta_d, phi_d = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in
+                                                           (theta_h, phi_h, theta_d, phi_d)))
+    st = np.sin(theta_d)
+    dx, dy, dz = st * np.cos(phi_d), st * np.sin(phi_d), np.cos(theta_d)
+    ch, sh, cp, sp = np.cos(theta_h), np.sin(theta_h), np.cos(phi_h), np.sin(phi_h)
+
+    def world(x, y, z):
+        x, z = ch * x + sh * z, ch * z - sh * x  # rot_y(theta_h)
+        return np.stack([cp * x - sp * y, sp * x + cp * y, z], axis=-1)  # rot_z(phi_h)
+
+    return world(dx, dy, dz), world(-dx, -dy, dz)
+
+
+def merl_bins(theta_h, theta_d, phi_d):
+    """Bin indices (i_theta_h, i_theta_d, i_phi_d) of half/difference angles, as BRDFRead.cpp computes them.
+
+    theta_h is warped, i = floor(sqrt(theta_h / (pi/2) * 90 * 90)) = floor(90 sqrt(2 theta_h / pi)),
+    which puts more bins near the specular peak; theta_d and phi_d are linear;
+    phi_d is taken over [0, pi), adding pi when negative.  Indices are clamped.
+    """
+    theta_h, theta_d, phi_d = (np.asarray(a, np.float64) for a in (theta_h, theta_d, phi_d))
+    i = np.sqrt(np.maximum(theta_h, 0.0) / (math.pi / 2.0) * 90 * 90).astype(np.int64)
+    j = (theta_d / (math.pi * 0.5) * 90).astype(np.int64)
+    k = (np.where(phi_d < 0.0, phi_d + math.pi, phi_d) / math.pi * 360 / 2).astype(np.int64)
+    return np.clip(i, 0, 89), np.clip(j, 0, 89), np.clip(k, 0, 179)
+
+
+def merl_index(wi, wo) -> np.ndarray:
+    """Flat MERL index, phi_d + 180 (theta_d + 90 theta_h), of direction pairs (``lookup_brdf_val``)."""
+    theta_h, _, theta_d, phi_d = half_diff(wi, wo)
+    i, j, k = merl_bins(theta_h, theta_d, phi_d)
+    return k + 180 * (j + 90 * i)
+
+
+def merl_angles(index=None, positions: str = "centre"):
+    """(theta_h, theta_d, phi_d) in radians of flat MERL bins (all bins when ``index`` is None).
+
+    ``positions="centre"`` places a sample at the middle of its bin in index
+    space (theta_h = ((i + 1/2) / 90)^2 pi/2, theta_d = (j + 1/2) pi/180,
+    phi_d = (k + 1/2) pi/180); ``"edge"`` at its lower edge (i, j, k for
+    i + 1/2, j + 1/2, k + 1/2).  Readers in the field disagree, and the choice
+    biases a fit by half a bin; centres map back to their own bins.
+    """
+    if positions not in ("centre", "edge"):
+        raise BrdfError(f"MERL positions '{positions}': expected 'centre' or 'edge'")
+    index = np.arange(MERL_SIZE) if index is None else np.asarray(index)
+    i, j, k = np.unravel_index(index, MERL_SHAPE)
+    off = 0.5 if positions == "centre" else 0.0
+    return ((i + off) / 90.0) ** 2 * (math.pi / 2), (j + off) * (math.pi / 180), (k + off) * (math.pi / 180)
+
+
+@functools.lru_cache(maxsize=2)
+def _merl_grid(positions: str):
+    theta_h, theta_d, phi_d = merl_angles(None, positions)
+    wi, wo = from_half_diff(theta_h, 0.0, theta_d, phi_d)
+    for a in (wi, wo):
+        a.setflags(write=False)
+    return wi, wo
+
+
+def merl_directions(positions: str = "centre") -> tuple[np.ndarray, np.ndarray]:
+    """(wi, wo), each (1458000, 3), of every MERL bin in flat order, with phi_h = 0.
+
+    Many bins lie below the horizon (their wi or wo has z <= 0).
+    """
+    wi, wo = _merl_grid(positions)
+    return wi.copy(), wo.copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _merl_weights() -> np.ndarray:
+    e = np.arange(91) / 90.0
+    th = e**2 * (math.pi / 2)  # theta_h bin edges
+    td = np.arange(91) * (math.pi / 180)  # theta_d bin edges
+    wh = np.cos(th[:-1]) - np.cos(th[1:])  # integral of sin(theta_h)
+    wd = 0.5 * (np.sin(td[1:]) ** 2 - np.sin(td[:-1]) ** 2)  # integral of cos(theta_d) sin(theta_d)
+    # 4 cos(theta_d) dw_h dw_d = dw_i dw_o; phi_h integrates to 2 pi; each phi_d bin also holds phi_d + pi.
+    w = 4.0 * (2 * math.pi) * (2 * math.pi / 180) * wh[:, None, None] * wd[None, :, None] * np.ones(180)
+    w = w.reshape(MERL_SIZE)
+    w.setflags(write=False)
+    return w
+
+
+def merl_weights() -> np.ndarray:
+    """Solid-angle density weights of the MERL grid: the measure of (wi, wo) pairs each bin stands for.
+
+    Exact integrals over each bin of dw_i dw_o = 4 cos(theta_d) dw_h dw_d
+    (Rusinkiewicz 1998), in sr^2, the same for centre and edge positions.  They
+    sum to 8 pi^2 over the grid and to about (2 pi)^2 over the bins above the
+    horizon.  Weighting residuals by them turns a sum over bins into an
+    integral over directions: the warped theta_h grid no longer over-counts the
+    specular peak.
+    """
+    return _merl_weights().copy()
+
+
+def merl_lookup(table, wi, wo) -> np.ndarray:
+    """Values (n, 3) of a MERL table at direction pairs: ``lookup_brdf_val`` without interpolation.
+
+    ``table`` is a (3, 1458000) array of values in 1/sr, or a set read by :func:`read_merl`.
+    """
+    if isinstance(table, SampleSet):
+        table = table.values.T
+    return np.asarray(table).reshape(3, MERL_SIZE)[:, merl_index(wi, wo)].T
+
+
+def read_merl(path, positions: str = "centre") -> SampleSet:
+    """Read a MERL ``.binary`` file: every bin, in flat order, as one sample with channels r, g, b.
+
+    Follows BRDFRead.cpp: header (90, 90, 180), planes R, G, B of float64
+    scaled by :data:`MERL_SCALE`.  Directions are the bins' ``positions``
+    (see :func:`merl_angles`), with phi_h = 0.  The mask is False where a value
+    is negative (a missing sample) and where a bin's position lies below the
+    horizon; ``weights`` are :func:`merl_weights`.
+    """
+    name = os.fspath(path)
+    merl_angles(0, positions)  # validates positions
+    size = os.path.getsize(path)
+    expected = f"expected {MERL_BYTES} (a 12-byte header, then 3 x {MERL_SIZE} float64)"
+    with open(path, "rb") as f:
+        head = f.read(12)
+        if len(head) == 12:
+            dims = tuple(int(d) for d in np.frombuffer(head, "<i4"))
+            if dims != MERL_SHAPE:
+                raise BrdfError(f"{name}: header says {dims[0]} x {dims[1]} x {dims[2]} bins, expected 90 x 90 x 180 "
+                                "(theta_h, theta_d, phi_d of a MERL file)")
+        if size != MERL_BYTES:
+            raise BrdfError(f"{name}: {size} bytes, {expected}")
+        raw = np.fromfile(f, "<f8", count=3 * MERL_SIZE).reshape(3, MERL_SIZE)
+    bad = ~np.isfinite(raw)
+    if bad.any():
+        c, n = divmod(int(np.flatnonzero(bad)[0]), MERL_SIZE)
+        i, j, k = np.unravel_index(n, MERL_SHAPE)
+        raise BrdfError(f"{name}: channel {MERL_CHANNELS[c]}, bin {n} (theta_h {i}, theta_d {j}, phi_d {k}): "
+                        f"{raw[c, n]} is not a finite number")
+    values = np.ascontiguousarray((raw * MERL_SCALE[:, None]).T)
+    wi, wo = _merl_grid(positions)
+    above = (wi[:, 2] > 0) & (wo[:, 2] > 0)
+    return SampleSet(wi.copy(), wo.copy(), values, channels=MERL_CHANNELS, mask=(values >= 0) & above[:, None],
+                     weights=_merl_weights().copy(),
+                     provenance={"file": name, "format": "merl", "positions": positions, "layout": "merl-grid"})
+
+
+def _merl_table(samples: SampleSet) -> np.ndarray:
+    """(3, 1458000) values in 1/sr for :func:`write_merl`; missing bins are -scale (stored -1)."""
+    if samples.n_channels not in (1, 3):
+        raise BrdfError(f"write_merl: MERL files hold 3 channels (r, g, b), the samples have {samples.n_channels}")
+    values = np.broadcast_to(samples.values, (samples.n, 3))
+    mask = np.broadcast_to(samples.mask, (samples.n, 3))
+    missing = -MERL_SCALE[:, None]
+    if samples.provenance.get("layout") == "merl-grid" and samples.n == MERL_SIZE:
+        # Row k is bin k.  Masked bins above the horizon become missing; those below keep their
+        # stored value, so that a file read and written again is unchanged.
+        above = (samples.wi[:, 2] > 0) & (samples.wo[:, 2] > 0)
+        return np.where(~mask.T & above, missing, values.T)
+    idx = merl_index(samples.wi, samples.wo)
+    table = np.empty((3, MERL_SIZE))
+    for c in range(3):
+        m = mask[:, c]
+        count = np.bincount(idx[m], minlength=MERL_SIZE)
+        total = np.bincount(idx[m], weights=values[m, c], minlength=MERL_SIZE)
+        table[c] = np.where(count > 0, total / np.maximum(count, 1), missing[c])
+    return table
+
+
+def write_merl(path, data) -> None:
+    """Write a MERL ``.binary`` file, atomically.
+
+    ``data`` is an array of values in 1/sr, shaped (3, 1458000) or
+    (3, 90, 90, 180) (negative entries mark missing bins), or a
+    :class:`SampleSet` with 3 channels (or 1, written to all three).  A set from
+    :func:`read_merl` is written bin for bin; any other set is binned with
+    :func:`merl_index`, averaging the unmasked samples that share a bin, and
+    bins without samples are written as missing (-1 before scaling).
+    """
+    if isinstance(data, SampleSet):
+        table = _merl_table(data)
+    else:
+        table = np.asarray(data, np.float64)
+        if table.shape not in ((3, MERL_SIZE), (3, *MERL_SHAPE)):
+            raise BrdfError(f"write_merl: expected values shaped (3, {MERL_SIZE}) or (3, 90, 90, 180), "
+                            f"got {table.shape}")
+        table = table.reshape(3, MERL_SIZE)
+    if not np.all(np.isfinite(table)):
+        raise BrdfError("write_merl: the values are not all finite")
+    stored = (table / MERL_SCALE[:, None]).astype("<f8")
+    with atomic_write(path, "wb") as f:
+        f.write(np.array(MERL_SHAPE, "<i4").tobytes())
+        f.write(stored.tobytes())
+
+
+# --- any format ------------------------------------------------------------------
+FORMATS = {".csv": "csv", ".binary": "merl", ".astm": "astm", ".txt": "astm"}
+
+
+def load_samples(path, radians: bool | None = None, positions: str = "centre") -> SampleSet:
+    """Read a sample file, choosing the reader by extension (.csv, .binary, .astm or .txt).
+
+    ``radians`` says the angles of a text file are in radians (default: no for
+    CSV, yes for ASTM); ``positions`` is the MERL bin position, "centre" or "edge".
+    """
+    fmt = FORMATS.get(Path(path).suffix.lower())
+    if fmt == "csv":
+        return read_csv(path, radians=bool(radians))
+    if fmt == "merl":
+        return read_merl(path, positions=positions)
+    if fmt == "astm":
+        return read_astm(path, radians=True if radians is None else radians)
+    raise BrdfError(f"{os.fspath(path)}: unknown sample format '{Path(path).suffix}' "
+                    f"(known: {', '.join(FORMATS)})")
+
+
+def check_enough_samples(samples: SampleSet, model, n_params: int | None = None) -> int:
+    """Raise unless the fitted (unmasked) values outnumber the parameters; return their count.
+
+    ``n_params`` defaults to the size of the model's flat parameter vector for
+    the samples' channels.  One value more than the parameters is the least
+    that leaves a residual degree of freedom for an uncertainty estimate.
+    """
+    if n_params is None or not isinstance(model, str):
+        from .models import get_model  # JAX: only where a model object is needed
+        from .params import Layout
+
+        model = get_model(model)
+        n_params = Layout(model, samples.n_channels).size if n_params is None else n_params
+    model_name = model if isinstance(model, str) else model.name
+    n_obs = int(np.count_nonzero(samples.mask))
+    if n_obs <= n_params:
+        src = samples.provenance.get("file", "samples")
+        masked = samples.mask.size - n_obs
+        detail = f"{samples.n} samples x {samples.n_channels} channels" + (f", {masked} masked" if masked else "")
+        raise BrdfError(f"{src}: {n_obs} values ({detail}) are too few for the {n_params} parameters of "
+                        f"'{model_name}' (need at least {n_params + 1})")
+    return n_obs

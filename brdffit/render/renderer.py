@@ -1,0 +1,256 @@
+"""The renderer's front: a caching :class:`Renderer`, :func:`render`, fit files and side-by-side comparisons."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..errors import BrdfError
+from ..models import Model, get_model
+from ._compile import compile_count
+from .gbuffer import GBuffer, Needs, _as_needs, check_size, geometry_pass
+from .image import label_strip, side_by_side, tonemap, write_exr, write_png
+from .scene import Camera, Light, Scene, as_scene
+from .shade import CHANNELS, Frame, lighting_pass, prepare_params
+
+
+class Renderer:
+    """A deferred renderer that keeps its G-buffer between frames.
+
+    A change of model, parameters, lights, ambient or background re-runs the
+    lighting pass only; a change of camera, scene (objects, transforms, maps)
+    or size re-runs the geometry pass too.  A model that reads a target the
+    cached G-buffer lacks (tangents, for an anisotropic model) re-runs the
+    geometry pass once, keeping the union of targets; ``needs="all"`` writes
+    every target up front, so that no model change ever does.
+
+    Counters, for viewers and tests: ``geometry_passes``, ``lighting_passes``
+    and ``compiles`` (renderer kernels traced, i.e. compiled, since this
+    renderer was made; kernels are shared by all renderers in the process).
+    ``timings`` holds the last frame's seconds per pass.
+    """
+
+    def __init__(self, scene: Any = "sphere", camera: Camera | None = None, size=(512, 512), *,
+                 needs: Needs | str | None = None, dtype=np.float32):
+        self.scene = as_scene(scene)
+        self.camera = camera or Camera()
+        self.size = check_size(size)
+        self.dtype = dtype
+        self._fixed = _as_needs(needs, self.scene) if needs is not None else None
+        self._gbuffer: GBuffer | None = None
+        self._key = None
+        self._capacities: dict[int, int] = {}
+        self.geometry_passes = 0
+        self.lighting_passes = 0
+        self.timings: dict[str, float] = {}
+        self._traces0 = compile_count()
+
+    @property
+    def compiles(self) -> int:
+        return compile_count() - self._traces0
+
+    @property
+    def gbuffer(self) -> GBuffer | None:
+        """The cached G-buffer (None before the first frame)."""
+        return self._gbuffer
+
+    def invalidate(self) -> None:
+        """Drop the cached G-buffer (the next frame runs the geometry pass)."""
+        self._gbuffer = None
+
+    def geometry(self, model: Model | str | None = None) -> GBuffer:
+        """The G-buffer for the current scene and camera, re-run only when stale."""
+        self.scene = as_scene(self.scene)
+        self.size = check_size(self.size)
+        key = (self.scene, self.camera, self.size)
+        want = self._fixed or (Needs.of(model, self.scene) if model is not None else Needs())
+        gb = self._gbuffer
+        if gb is not None and self._key == key and gb.needs.covers(want):
+            return gb
+        if gb is not None and self._key == key:
+            want = want | gb.needs  # same view, a model reading more: keep what the others read
+        if self._key is None or self._key[0] != self.scene:
+            self._capacities = {}
+        caps = tuple(self._capacities.get(k, 0) for k in range(len(self.scene.objects)))
+        t0 = time.perf_counter()
+        gb = geometry_pass(self.scene, self.camera, self.size, want, dtype=self.dtype, capacities=caps)
+        self.timings["geometry"] = time.perf_counter() - t0
+        # never shrink a capacity: the next view reuses the compiled kernel
+        self._capacities = {k: max(c, self._capacities.get(k, 0)) for k, c in enumerate(gb.capacities)}
+        self._gbuffer, self._key = gb, key
+        self.geometry_passes += 1
+        return gb
+
+    def render(self, model: Model | str, params: Mapping | None = None, lights: Sequence[Light] | None = None,
+               ambient=0.0, background=(0.0, 0.0, 0.0), *, camera: Camera | None = None,
+               scene: Any = None) -> Frame:
+        """One frame; ``camera`` and ``scene`` (when given) replace the renderer's own."""
+        if camera is not None:
+            self.camera = camera
+        if scene is not None:
+            self.scene = as_scene(scene)
+        self.timings = {}
+        gb = self.geometry(model)
+        t0 = time.perf_counter()
+        frame = lighting_pass(gb, model, params, lights, ambient, background)
+        frame.planes[0].block_until_ready()
+        self.timings["lighting"] = time.perf_counter() - t0
+        self.lighting_passes += 1
+        return frame
+
+
+def render(model: Model | str, params: Mapping | None = None, scene: Any = "sphere", camera: Camera | None = None,
+           size=(512, 512), lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0), *,
+           needs: Needs | str | None = None, dtype=np.float32) -> Frame:
+    """Render ``model`` with ``params`` (defaults where missing) on ``scene``: one geometry and one lighting pass.
+
+    ``scene`` is a :class:`Scene`, an object or shape, ``"sphere"``, ``"plane"``
+    or an OBJ path; ``lights`` default to four (key, fill, two directional).
+    """
+    scene = as_scene(scene)
+    model = get_model(model)
+    gb = geometry_pass(scene, camera, size, needs if needs is not None else Needs.of(model, scene), dtype=dtype)
+    return lighting_pass(gb, model, params, lights, ambient, background)
+
+
+# --- fit files -------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class FitEntry:
+    """One fitted material: model, its parameters (validated), channel names and a label."""
+
+    model: Model
+    params: Mapping[str, Any]
+    channels: tuple[str, ...] = ("r", "g", "b")
+    label: str = ""
+
+
+def _entry(d: Mapping, src: str, default_channels) -> FitEntry:
+    if not isinstance(d, Mapping) or "model" not in d:
+        raise BrdfError(f"{src}: a fit needs a 'model' (or a list of fits under 'fits')")
+    try:
+        model = get_model(str(d["model"]))
+        params = d.get("params", {})
+        if not isinstance(params, Mapping):
+            raise BrdfError("'params' must be an object of NAME: number or list")
+        channels = d.get("channels", default_channels)
+        lens = {len(v) for v in params.values() if isinstance(v, (list, tuple))}
+        if channels is None:
+            channels = ("value",) if not lens or lens == {1} else tuple("rgb") if lens == {3} else \
+                tuple(str(k) for k in range(max(lens)))
+        if isinstance(channels, str) or not all(isinstance(c, str) for c in channels):
+            raise BrdfError("'channels' must be a list of names")
+        channels = tuple(channels)
+        if len(channels) not in (1, CHANNELS):
+            raise BrdfError(f"{len(channels)} channels ({', '.join(channels)}): the renderer draws 1 (grey) "
+                            "or 3 (RGB)")
+        for name, v in params.items():
+            if isinstance(v, (list, tuple)) and len(v) != len(channels):
+                raise BrdfError(f"parameter '{name}' has {len(v)} values for {len(channels)} channels")
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) or (
+                    isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                         for x in v))):
+                raise BrdfError(f"parameter '{name}': expected a number or a list of numbers")
+        prepare_params(model, params, np.float64)  # names, bounds, channel counts
+    except BrdfError as e:
+        raise BrdfError(f"{src}: {e}") from None
+    return FitEntry(model, dict(params), channels, str(d.get("label") or model.name))
+
+
+def load_fit(fit: str | os.PathLike | Mapping) -> list[FitEntry]:
+    """The fits in a fit file (or an already parsed dict): one entry, or several under ``fits``."""
+    if isinstance(fit, Mapping):
+        src, data = "fit", fit
+    else:
+        src = os.fspath(fit)
+        try:
+            with open(src, encoding="utf-8") as fh:
+                data = json.load(fh)
+        except FileNotFoundError:
+            raise BrdfError(f"{src}: no such fit file") from None
+        except IsADirectoryError:
+            raise BrdfError(f"{src}: is a directory, not a fit file") from None
+        except json.JSONDecodeError as e:
+            raise BrdfError(f"{src}:{e.lineno}: not valid JSON ({e.msg})") from None
+        except UnicodeDecodeError:
+            raise BrdfError(f"{src}: not a text file (fit files are JSON)") from None
+    if isinstance(data, Mapping) and "fits" in data:
+        fits = data["fits"]
+        if not isinstance(fits, list) or not fits:
+            raise BrdfError(f"{src}: 'fits' must be a non-empty list")
+        return [_entry(d, f"{src}: fits[{k}]", data.get("channels")) for k, d in enumerate(fits)]
+    return [_entry(data, src, None)]
+
+
+def render_fit(fit: str | os.PathLike | Mapping | FitEntry, scene: Any = "sphere", camera: Camera | None = None,
+               size=(512, 512), lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0),
+               *, index: int | None = None, renderer: Renderer | None = None) -> Frame:
+    """Render a fitted material from a fit file or dict (``index`` picks one of several fits)."""
+    entries = [fit] if isinstance(fit, FitEntry) else load_fit(fit)
+    if index is None and len(entries) > 1:
+        raise BrdfError(f"the fit holds {len(entries)} fits: pick one with index=, or compare them")
+    e = entries[index or 0] if index is None or -len(entries) <= index < len(entries) else None
+    if e is None:
+        raise BrdfError(f"fit index {index} out of range (the fit holds {len(entries)})")
+    r = renderer or Renderer(scene, camera, size)
+    return r.render(e.model, e.params, lights, ambient, background)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Comparison:
+    """Several materials rendered under the same scene, camera and lights, side by side."""
+
+    frames: tuple[Frame, ...]
+    labels: tuple[str, ...]
+    gap: int = 4
+
+    def hdr(self) -> np.ndarray:
+        """Linear radiance [H, n W + gaps, 3] (no labels)."""
+        return side_by_side([f.rgb for f in self.frames], self.gap)
+
+    def srgb8(self, exposure: float = 0.0, tone: str = "reinhard") -> np.ndarray:
+        """Tone-mapped panels with a label strip below them."""
+        panels = side_by_side([tonemap(f.planes, exposure, tone) for f in self.frames], self.gap)
+        strip = label_strip(self.labels, self.frames[0].rgb.shape[1], self.gap)
+        return np.concatenate([panels, strip], axis=0)
+
+    def save_png(self, path, exposure: float = 0.0, tone: str = "reinhard") -> None:
+        write_png(path, self.srgb8(exposure, tone))
+
+    def save_exr(self, path, half: bool = False) -> None:
+        write_exr(path, self.hdr(), half=half)
+
+
+def compare(entries: Sequence, scene: Any = "sphere", camera: Camera | None = None, size=(512, 512),
+            lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0)) -> Comparison:
+    """Render each entry (a fit file or dict, a :class:`FitEntry`, a model name, or (model, params))
+    under the same light; one geometry pass serves them all.
+    """
+    items: list[FitEntry] = []
+    for e in entries:
+        if isinstance(e, FitEntry):
+            items.append(e)
+        elif isinstance(e, (str, os.PathLike)) and os.fspath(e).lower().endswith(".json"):
+            items.extend(load_fit(e))
+        elif isinstance(e, Mapping):
+            items.extend(load_fit(e))
+        elif isinstance(e, (str, Model)):
+            m = get_model(e)
+            items.append(FitEntry(m, {}, label=m.name))
+        else:
+            m, p = e
+            m = get_model(m)
+            items.append(FitEntry(m, dict(p), label=m.name))
+    if not items:
+        raise BrdfError("nothing to compare")
+    scene = as_scene(scene)
+    needs = Needs()
+    for e in items:
+        needs = needs | Needs.of(e.model, scene)
+    r = Renderer(scene, camera, size, needs=needs)
+    frames = tuple(r.render(e.model, e.params, lights, ambient, background) for e in items)
+    return Comparison(frames, tuple(e.label for e in items))
