@@ -446,8 +446,7 @@ def _uncertainty(spec: Spec, x, r, jac, n_used, has_sigma):
     """Gauss-Newton covariance at the optimum, in the natural parameters."""
     lo, hi = spec.layout.lower, spec.layout.upper
     span = hi - lo
-    g = jac.T @ r
-    at_bound = ((x <= lo + 1e-9 * span) & (g >= 0)) | ((x >= hi - 1e-9 * span) & (g <= 0))
+    at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
     free = ~at_bound
     p = len(x)
     cov = np.full((p, p), np.nan)
@@ -457,19 +456,24 @@ def _uncertainty(spec: Spec, x, r, jac, n_used, has_sigma):
     s2 = 1.0 if has_sigma else float(r @ r) / dof
     scale = np.sqrt(np.maximum(np.diagonal(a), 1e-300))
     an = a / np.outer(scale, scale)
-    ev = np.linalg.eigvalsh(an) if an.size else np.ones(1)
+    eig = np.linalg.eigh(an) if an.size else (np.ones(1), np.ones((1, 1)))
     inv = np.linalg.pinv(an, rcond=1e-14) / np.outer(scale, scale)
     cov[np.ix_(free, free)] = s2 * inv
-    return r, cov, at_bound, ev
+    return r, cov, at_bound, eig
 
 
-def _identifiability(labels, free, cov, ev, jac_col_ok):
+def _identifiability(labels, free, cov, eig, jac_col_ok):
     out = []
     bad = [lab for lab, ok, f in zip(labels, jac_col_ok, free) if f and not ok]
     if bad:
         out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
-    if ev.size and ev.min() < 1e-10 * max(ev.max(), 1e-300) and not bad:
-        out.append("parameters are nearly degenerate (normal matrix condition > 1e10): uncertainties are unreliable")
+    ev, vec = eig
+    free_labels = [lab for lab, f in zip(labels, free) if f]
+    for k in np.flatnonzero(ev < 1e-8 * max(ev.max(initial=0.0), 1e-300)):
+        names = [lab for lab, v in zip(free_labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
+        if len(names) > 1:
+            out.append(f"not identifiable from these samples: only a combination of {', '.join(names)} is "
+                       f"determined (normal matrix condition > 1e8)")
     sd = np.sqrt(np.abs(np.diagonal(cov)))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sd, sd)

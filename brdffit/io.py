@@ -14,8 +14,8 @@ CSV (the format of ``brdffit fit`` and ``brdffit generate``)
     value columns in 1/sr (``value`` for one channel, or names such as
     ``r, g, b`` or wavelengths, in the order of the channels of per-channel
     parameters); optional standard deviations ``sigma`` (every channel) or
-    ``sigma_<column>`` (one per value column).  Lines starting with ``#``
-    are comments.
+    ``sigma_<column>`` (one per value column; names starting with ``sigma``
+    are reserved for these).  Lines starting with ``#`` are comments.
 MERL binary (``.binary``)
     Matusik, Pfister, Brand, McMillan 2003, "A data-driven reflectance
     model", SIGGRAPH; laid out as the reference reader ``BRDFRead.cpp`` reads
@@ -71,7 +71,7 @@ def _read_text(path) -> str:
         raise BrdfError(f"{name}, line {line}: not UTF-8 text (byte {e.start} is 0x{data[e.start]:02x})") from None
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
-    if not text.strip():
+    if not text or text.isspace():
         raise BrdfError(f"{name}: the file is empty")
     return text
 
@@ -92,22 +92,29 @@ def _data_lines(body: str, first_line: int):
             yield first_line + k, text
 
 
-def _parse_rows(name: str, body: str, first_line: int, columns: list[str]) -> np.ndarray:
-    """The numbers of ``body`` as an (n, len(columns)) array.
+def _load_fast(source, skiprows: int, ncols: int) -> np.ndarray | None:
+    """numpy's C parser on a whole table; None where it refuses or finds another cell count."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy warns of an empty table; the careful pass names it
+        try:
+            arr = np.loadtxt(source, delimiter=",", comments="#", ndmin=2, dtype=np.float64, skiprows=skiprows,
+                             encoding="utf-8-sig")
+        except (ValueError, UnicodeDecodeError):
+            return None
+    return arr if arr.shape[0] and arr.shape[1] == ncols else None
 
-    Fast path: numpy's C parser on the whole text.  When it refuses (or finds a
-    different cell count), a line-by-line pass names the first bad line; it
-    also reads the files numpy refuses but we accept (lines of blanks).
+
+def _parse_rows(name: str, body: str, first_line: int, columns: list[str], fast: bool = True) -> np.ndarray:
+    """The numbers of ``body`` as an (n, len(columns)) array, by numpy's parser where it can.
+
+    Where numpy refuses (or with ``fast=False``, when it already has), a
+    careful line-by-line pass names the first bad line; it also reads what
+    numpy refuses but we accept (lines of blanks).
     """
     if not _CONTENT.search(body):
         raise BrdfError(f"{name}: no samples after the header (line {first_line - 1})")
-    try:
-        arr = np.loadtxt(io.StringIO(body), delimiter=",", comments="#", ndmin=2, dtype=np.float64)
-    except ValueError as e:
-        arr, reason = None, str(e)
-    else:
-        reason = f"{arr.shape[1]} columns"
-    if arr is not None and arr.shape[1] == len(columns):
+    arr = _load_fast(io.StringIO(body), 0, len(columns)) if fast else None
+    if arr is not None:
         return arr
     rows = []
     for line, text in _data_lines(body, first_line):
@@ -120,8 +127,6 @@ def _parse_rows(name: str, body: str, first_line: int, columns: list[str]) -> np
             if not _is_number(cell):
                 raise BrdfError(f"{name}, line {line}, column '{col}': '{cell}' is not a number")
         rows.append([float(c) for c in cells])
-    if not rows:  # pragma: no cover - _CONTENT found a row above
-        raise BrdfError(f"{name}: no samples ({reason})")
     return np.array(rows, dtype=np.float64)
 
 
@@ -165,7 +170,7 @@ def _columns(name: str, names: list[str], line: int, aliases=None):
             raise BrdfError(f"{name}, line {line}: columns 'sigma' and '{other[0]}' are both given (use one form)")
         return [seen[a] for a in ANGLES], values, [sigmas["sigma"]] * len(values)
     for c in sigmas:
-        if c[len("sigma_"):] not in value_names or not c.startswith("sigma_"):
+        if not c.startswith("sigma_") or c[len("sigma_"):] not in value_names:
             raise BrdfError(f"{name}, line {line}: column '{c}' is the sigma of no value column "
                             f"(value columns: {', '.join(value_names)})")
     for v in value_names:
@@ -255,21 +260,37 @@ def read_csv(path, radians: bool = False) -> SampleSet:
     Negative values are kept and counted in a :class:`NegativeValuesWarning`.
     """
     name = os.fspath(path)
-    text = _read_text(path)
-    m = _CONTENT.search(text)
-    if not m:
-        raise BrdfError(f"{name}: no header row (the file has only comments)")
-    line = text.count("\n", 0, m.start()) + 1
-    end = text.find("\n", m.start())
-    header, body = (text[m.start():], "") if end < 0 else (text[m.start():end], text[end + 1:])
+    header, line = _csv_header(path, name)
     names = [c.strip().strip('"').strip() for c in header.split(",")]
     if all(_is_number(c) for c in names):
         raise BrdfError(f"{name}, line {line}: the first row holds numbers, not column names "
                         f"(expected a header such as {', '.join(ANGLES)}, value)")
     angle_idx, value_idx, sigma_idx = _columns(name, names, line)
-    arr = _parse_rows(name, body, line + 1, names)
-    return _to_samples(name, "csv", names, arr, lambda r: _line_of_row(body, line + 1, r), radians,
+    @functools.cache
+    def body() -> str:  # the text after the header, read only for the careful pass and for messages
+        parts = _read_text(path).split("\n", line)
+        return parts[line] if len(parts) > line else ""
+
+    arr = _load_fast(path, line, len(names))  # the whole file at C speed, no copy of its text
+    if arr is None:
+        arr = _parse_rows(name, body(), line + 1, names, fast=False)
+    return _to_samples(name, "csv", names, arr, lambda r: _line_of_row(body(), line + 1, r), radians,
                        angle_idx, value_idx, sigma_idx, {})
+
+
+def _csv_header(path, name) -> tuple[str, int]:
+    """The first line that is neither blank nor a comment, and its number; reads no further."""
+    blank = True
+    with open(path, "rb") as f:
+        for k, raw in enumerate(f, start=1):
+            try:
+                text = raw.decode("utf-8-sig" if k == 1 else "utf-8").strip()
+            except UnicodeDecodeError:
+                raise BrdfError(f"{name}, line {k}: not UTF-8 text") from None
+            blank = blank and not text
+            if text and not text.startswith("#"):
+                return text, k
+    raise BrdfError(f"{name}: the file is empty" if blank else f"{name}: no header row (the file has only comments)")
 
 
 def _dir_angles(w) -> tuple[np.ndarray, np.ndarray]:
@@ -351,14 +372,16 @@ def read_astm(path, radians: bool = True) -> SampleSet:
             num_points = int(rest)
         header[key] = rest
     if vars_at is None:
-        raise BrdfError(f"{name}: no VARS line (ASTM E1392 names the columns as 'VARS theta_i,phi_i,theta_s,phi_s,...')")
+        raise BrdfError(f"{name}: no VARS line (ASTM E1392 names the columns as "
+                        "'VARS theta_i,phi_i,theta_s,phi_s,...')")
     line = vars_at + 1
     names = [c.strip() for c in re.split(r"[,\s]+", lines[vars_at].strip()[4:].strip())]
     angle_idx, value_idx, sigma_idx = _columns(name, names, line, _ASTM_ALIASES)
     body = "\n".join(lines[vars_at + 1:])
     arr = _parse_rows(name, body, line + 1, names)
     if num_points is not None and num_points != len(arr):
-        raise BrdfError(f"{name}: NUM_POINTS says {num_points} but {len(arr)} data rows follow the VARS line (line {line})")
+        raise BrdfError(f"{name}: NUM_POINTS says {num_points} but {len(arr)} data rows follow "
+                        f"the VARS line (line {line})")
     return _to_samples(name, "astm", names, arr, lambda r: _line_of_row(body, line + 1, r), radians,
                        angle_idx, value_idx, sigma_idx, {"header": header})
 

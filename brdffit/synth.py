@@ -86,7 +86,8 @@ def gonio(rng=None, *, theta_i_step=15.0, theta_i_max=75.0, phi_i_step=0.0, thet
     pi_ = np.zeros(1) if phi_i_step == 0 else _azimuths(phi_i_step, "phi_i")
     to = _grid(theta_o_step, theta_o_max, "theta_o")
     po = _azimuths(phi_o_step, "phi_o")
-    inc = [(t, p) for t in ti for p in (pi_ if t > 0 else pi_[:1])]  # rotating the sample at normal incidence adds nothing
+    # At normal incidence, turning the sample only permutes the detector grid: measure it once.
+    inc = [(t, p) for t in ti for p in (pi_ if t > 0 else pi_[:1])]
     det = [(0.0, 0.0)] + [(t, p) for t in to if t > 0 for p in po]
     inc, det = np.array(inc), np.array(det)
     wi = _dirs(np.repeat(inc[:, 0], len(det)), np.repeat(inc[:, 1], len(det)))
@@ -207,6 +208,17 @@ def _turn(w, t1, t2, a, b):
     return w * np.cos(r) + (a[:, None] * t1 + b[:, None] * t2) * np.sinc(r / math.pi)
 
 
+def _jitter_variance(f_at, wi, wo, j):
+    """First-order variance of f from jitter j (radians) of each arm along its two tangents:
+    the sum over the four axes of (f(w + j t) - f(w - j t))^2 / 4."""
+    ti, to = _tangents(wi), _tangents(wo)
+    var = 0.0
+    for a, b in ((np.full(len(wi), j), np.zeros(len(wi))), (np.zeros(len(wi)), np.full(len(wi), j))):
+        var = var + 0.25 * (f_at(_turn(wi, *ti, a, b), wo) - f_at(_turn(wi, *ti, -a, -b), wo)) ** 2
+        var = var + 0.25 * (f_at(wi, _turn(wo, *to, a, b)) - f_at(wi, _turn(wo, *to, -a, -b))) ** 2
+    return var
+
+
 _CHANNEL = re.compile(r"[A-Za-z0-9_.+-]+")
 
 
@@ -275,16 +287,9 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
     f_meas = f
     if noise.jitter > 0:
         j = math.radians(noise.jitter)
-        ti, to = _tangents(wi), _tangents(wo)
         a = rng.standard_normal((4, len(wi))) * j
-        f_meas = f_at(_turn(wi, *ti, a[0], a[1]), _turn(wo, *to, a[2], a[3]))
-        one, zero = np.full(len(wi), j), np.zeros(len(wi))
-        for k in range(4):
-            step = [(one, zero), (zero, one)][k % 2]
-            arm_i = k < 2
-            plus = (_turn(wi, *ti, *step), wo) if arm_i else (wi, _turn(wo, *to, *step))
-            minus = (_turn(wi, *ti, -step[0], -step[1]), wo) if arm_i else (wi, _turn(wo, *to, -step[0], -step[1]))
-            var = var + 0.25 * (f_at(*plus) - f_at(*minus)) ** 2
+        f_meas = f_at(_turn(wi, *_tangents(wi), a[0], a[1]), _turn(wo, *_tangents(wo), a[2], a[3]))
+        var = var + _jitter_variance(f_at, wi, wo, j)
     z = rng.standard_normal((3, *f.shape))
     y = f_meas * (1.0 + noise.gain * z[0]) + noise.floor * z[1] + np.sqrt(noise.shot * np.maximum(f_meas, 0.0)) * z[2]
 
@@ -318,7 +323,8 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
         "version": __version__,
     }
     samples = SampleSet(wi, wo, y, sigma=sigma, channels=names, weights=weights,
-                        provenance={"format": "synthetic", "model": model.name, "geometry": geometry, "seed": int(seed)})
+                        provenance={"format": "synthetic", "model": model.name, "geometry": geometry,
+                                    "seed": int(seed)})
     return samples, truth
 
 

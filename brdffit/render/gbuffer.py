@@ -158,6 +158,21 @@ class GBuffer:
     def nbytes(self) -> int:
         return sum(int(a.nbytes) for a in self.planes.values())
 
+    @property
+    def n_tiles(self) -> int:
+        w, h = self.size
+        return -(-w // raster.TILE) * -(-h // raster.TILE)
+
+    @functools.cached_property
+    def tiles(self) -> np.ndarray:
+        """Indices of the TILE x TILE tiles with coverage (row-major), for the compacted lighting pass."""
+        w, h = self.size
+        t = raster.TILE
+        m = np.zeros((-(-h // t) * t, -(-w // t) * t), bool)
+        m[:h, :w] = self.mask
+        occ = m.reshape(m.shape[0] // t, t, m.shape[1] // t, t).any(axis=(1, 3))
+        return np.flatnonzero(occ).astype(np.int32)
+
     def target(self, name: str) -> np.ndarray:
         """One target as ``[H, W, 3]`` (or ``[H, W]`` for roughness), numpy."""
         if name not in TARGETS:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import tempfile
+import secrets
 from typing import Sequence
 
 import jax
@@ -76,14 +76,16 @@ def tonemap(planes, exposure: float = 0.0, tone: str = "reinhard") -> np.ndarray
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path beside ``path``; on success move it onto ``path``, else remove it."""
+    """Yield a temporary path beside ``path``; on success move it onto ``path``, else remove it.
+
+    The temporary name is new (not created here), so the writer makes the file
+    with the user's usual permissions.
+    """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
+    folder, base = os.path.split(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise BrdfError(f"{path}: folder {folder} does not exist")
-    suffix = os.path.splitext(path)[1]
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=folder)
-    os.close(fd)
+    tmp = os.path.join(folder, f".{base}.{os.getpid()}.{secrets.token_hex(4)}.tmp{os.path.splitext(base)[1]}")
     try:
         yield tmp
         os.replace(tmp, path)

@@ -384,11 +384,11 @@ def builtin_scene(name: str = "sphere") -> Scene:
 
 
 def default_lights() -> tuple[Light, ...]:
-    """A key, fill, rim and top light: the preview's default set of four."""
-    return (PointLight((3.0, 3.0, 3.5), (1.0, 1.0, 1.0), 18.0),
-            PointLight((-4.0, 1.0, 2.5), (0.8, 0.85, 1.0), 6.0),
-            DirectionalLight((-0.3, 0.5, -1.0), (1.0, 0.95, 0.9), 0.6),
-            DirectionalLight((0.0, 1.0, 0.2), (1.0, 1.0, 1.0), 0.3))
+    """A key, fill, rim and top light: the preview's default set of four (key irradiance about 2 at the origin)."""
+    return (PointLight((3.0, 3.0, 3.5), (1.0, 1.0, 1.0), 60.0),
+            PointLight((-4.0, 1.0, 2.5), (0.8, 0.85, 1.0), 12.0),
+            DirectionalLight((-0.3, 0.5, -1.0), (1.0, 0.95, 0.9), 1.0),
+            DirectionalLight((0.0, 1.0, 0.2), (1.0, 1.0, 1.0), 0.5))
 
 
 # --- Wavefront OBJ ---------------------------------------------------------------
@@ -446,7 +446,8 @@ def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
             fail(lineno, f"bad {kind} index '{tok}'")
         j = i - 1 if i > 0 else count + i  # negative: relative to the elements read so far
         if i == 0 or not 0 <= j < count:
-            have = f"{count} {kind}{'s' if count != 1 else ''}" if count else f"no {kind}s"
+            plural = {"vertex": "vertices", "texture": "texture coordinates", "normal": "normals"}[kind]
+            have = f"no {plural}" if not count else f"1 {kind}" if count == 1 else f"{count} {plural}"
             fail(lineno, f"{kind} index {i} out of range ({have} defined before this line)")
         return j
 

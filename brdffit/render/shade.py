@@ -39,10 +39,18 @@ from ..errors import BrdfError
 from ..models import Model, as_param_arrays, get_model
 from ._compile import counted
 from .gbuffer import GBuffer, slots
+from .raster import TILE, bucket
 from .scene import DirectionalLight, Light, PointLight
 
 #: colour channels of every rendered image
 CHANNELS = 3
+#: lights fused into one pass over the pixels (then single lights for the rest); measured: one
+#: pass per light costs a third more at 4 lights, the pass being bound by memory traffic
+LIGHTS_PER_STEP = 4
+#: compaction of covered tiles pays from this many active lights on (measured: benchmarks/render_speed.py)
+COMPACT_MIN_LIGHTS = 8
+#: ... and only where at most this fraction of the tiles is covered
+COMPACT_MAX_COVERAGE = 0.75
 
 
 # --- inputs at the edge -----------------------------------------------------------
@@ -92,8 +100,8 @@ def pack_lights(lights: Sequence[Light], bound: np.ndarray | None = None, cull: 
         if cull and (not np.any(rgb > 0) or (bound is not None and not _can_reach(bound, x))):
             continue
         rows.append((x, rgb))
-    cap = max(4, 1 << max(0, len(lights) - 1).bit_length())
-    lpos = np.zeros((cap, 4), dtype)
+    cap = max(4, LIGHTS_PER_STEP, 1 << max(0, len(lights) - 1).bit_length())
+    lpos = np.tile(np.array([0.0, 0.0, 1.0, 0.0], dtype), (cap, 1))  # padding: a harmless direction, rgb 0
     lrgb = np.zeros((cap, 3), dtype)
     for k, (x, rgb) in enumerate(rows):
         lpos[k], lrgb[k] = x, rgb
@@ -144,9 +152,8 @@ def _eval(model: Model, p, ix, iy, iz, ox, oy, oz):
     return _plane(model.eval_soa(p, ix, iy, iz, ox, oy, oz))
 
 
-@functools.partial(jax.jit, static_argnames=("model",))
-@counted("lighting")
-def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, *, model: Model):
+def _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background, model: Model):
+    """Radiance planes for G-buffer planes of any one shape ([H, W], or [tiles, 64] when compacted)."""
     mask = planes["mask"]
     n = (planes["nx"], planes["ny"], planes["nz"])
     p = (planes["px"], planes["py"], planes["pz"])
@@ -181,7 +188,7 @@ def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, *, mo
         inv = jax.lax.rsqrt(wo[0] * wo[0] + wo[1] * wo[1] + wo[2] * wo[2])
         return local([c * inv for c in wo])
 
-    def body(l, acc):
+    def one(l, acc):
         x = lpos[l]
         d = [x[k] - x[3] * p[k] for k in range(3)]  # w = 1: toward a point; w = 0: a direction
         r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
@@ -192,13 +199,51 @@ def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, *, mo
         return tuple(acc[c] + _eval(model, chan[c], ix, iy, iz, ox, oy, oz) * (weight * lrgb[l, c])
                      for c in range(CHANNELS))
 
+    def step(j, acc):
+        # LIGHTS_PER_STEP lights fused in one pass over the pixels
+        for q in range(LIGHTS_PER_STEP):
+            acc = one(j * LIGHTS_PER_STEP + q, acc)
+        return acc
+
     zero = jnp.zeros_like(n[0])
-    acc = jax.lax.fori_loop(0, n_active, body, (zero,) * CHANNELS)
+    full = n_active // LIGHTS_PER_STEP
+    acc = jax.lax.fori_loop(0, full, step, (zero,) * CHANNELS)
+    acc = jax.lax.fori_loop(full * LIGHTS_PER_STEP, n_active, one, acc)  # the rest, one light at a time
     out = []
     for c in range(CHANNELS):
         rho = sum(_plane(chan[c][k]) for k in sl.diffuse) if sl.diffuse else 0.0
         out.append(jnp.where(mask, acc[c] + ambient[c] * rho, background[c]))
     return tuple(out)
+
+
+def _to_tiles(a, tile):
+    """[H, W] -> [n_tiles + 1, tile * tile] (row-major tiles, zero-padded; the last row is a dummy tile)."""
+    h, w = a.shape
+    nty, ntx = -(-h // tile), -(-w // tile)
+    a = jnp.pad(a, ((0, nty * tile - h), (0, ntx * tile - w)))
+    a = a.reshape(nty, tile, ntx, tile).transpose(0, 2, 1, 3).reshape(nty * ntx, tile * tile)
+    return jnp.concatenate([a, jnp.zeros((1, tile * tile), a.dtype)])
+
+
+def _from_tiles(a, h, w, tile):
+    nty, ntx = -(-h // tile), -(-w // tile)
+    return a[: nty * ntx].reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile, ntx * tile)[:h, :w]
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+@counted("lighting")
+def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, tiles, *, model: Model):
+    if tiles is None:
+        return _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background, model)
+    # compacted: shade only the covered TILE x TILE tiles, gathered as rows, then scatter them back
+    h, w = planes["mask"].shape
+    sub = {k: _to_tiles(v, TILE)[tiles] for k, v in planes.items()}
+    out = _shade_pixels(sub, params, lpos, lrgb, n_active, eye, ambient, background, model)
+    full = []
+    for c in range(CHANNELS):
+        dst = jnp.full((-(-h // TILE) * -(-w // TILE) + 1, TILE * TILE), background[c], out[c].dtype)
+        full.append(_from_tiles(dst.at[tiles].set(out[c], mode="promise_in_bounds"), h, w, TILE))
+    return tuple(full)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -208,6 +253,8 @@ class Frame:
     planes: tuple[jax.Array, jax.Array, jax.Array]
     gbuffer: GBuffer
     lights_shaded: int = 0
+    #: tiles the compacted lighting pass had room for (0: not compacted)
+    tile_capacity: int = 0
 
     @functools.cached_property
     def rgb(self) -> np.ndarray:
@@ -232,12 +279,18 @@ class Frame:
 
 def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None = None,
                   lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0), *,
-                  cull_lights: bool = True) -> Frame:
+                  cull_lights: bool = True, compact: bool | None = None, tile_capacity: int = 0) -> Frame:
     """Shade ``gbuffer`` with ``model`` and ``params`` under ``lights`` plus ``ambient``.
 
     Only the lighting kernel runs: a parameter, model or light change on a
     cached G-buffer costs one pass.  ``lights`` defaults to
     :func:`~brdffit.render.scene.default_lights`.
+
+    ``compact`` shades only the covered 8x8 tiles (gathered, shaded, scattered
+    back); None chooses it where the benchmark shows it pays: from
+    ``COMPACT_MIN_LIGHTS`` active lights on, with at most ``COMPACT_MAX_COVERAGE``
+    of the tiles covered.  ``tile_capacity`` keeps the compacted shape from
+    shrinking between frames (pass back ``Frame.tile_capacity``).
     """
     from .scene import default_lights
 
@@ -249,8 +302,17 @@ def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None =
     p = prepare_params(model, params, dtype)
     lights = default_lights() if lights is None else tuple(lights)
     lpos, lrgb, n_active = pack_lights(lights, gbuffer.bound, cull_lights, dtype)
+    occupied = gbuffer.tiles
+    if compact is None:
+        compact = n_active >= COMPACT_MIN_LIGHTS and len(occupied) <= COMPACT_MAX_COVERAGE * gbuffer.n_tiles
+    tiles, cap = None, 0
+    if compact:
+        cap = bucket(max(len(occupied), tile_capacity), floor=16)
+        tiles = np.full(cap, gbuffer.n_tiles, np.int32)
+        tiles[: len(occupied)] = occupied
+        tiles = jnp.asarray(tiles)
     planes = _shade(dict(gbuffer.planes), {k: jnp.asarray(v) for k, v in p.items()}, jnp.asarray(lpos),
                     jnp.asarray(lrgb), jnp.asarray(n_active, jnp.int32),
                     jnp.asarray(gbuffer.camera.eye, dtype), jnp.asarray(_colour3(ambient, "ambient"), dtype),
-                    jnp.asarray(_colour3(background, "background"), dtype), model=model)
-    return Frame(planes, gbuffer, n_active)
+                    jnp.asarray(_colour3(background, "background"), dtype), tiles, model=model)
+    return Frame(planes, gbuffer, n_active, cap)

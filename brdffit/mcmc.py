@@ -1,0 +1,347 @@
+"""Bayesian fitting: sample the posterior of a fit's parameters with emcee.
+
+The sampler is emcee's affine-invariant ensemble (Goodman and Weare 2010,
+"Ensemble samplers with affine invariance"; Foreman-Mackey et al. 2013,
+"emcee: the MCMC hammer").  The log-probability of all walkers is ONE jitted,
+vmapped JAX function (``vectorize=True``), built from
+:func:`brdffit.fitting.residuals`, so that the sampler sees exactly the model
+code the least-squares fit used.
+
+Likelihood of the weighted residuals ``r = (f - y) / sigma`` (sigma of the
+data; without one, the fit's residual scale ``s0 = sqrt(RSS / (n - p))``):
+
+``gaussian``
+    ``log L = -1/2 sum (r / s)^2 - n log s``
+``student``
+    Student-t with nu = 4, robust to outliers:
+    ``log L = -(nu + 1)/2 sum log(1 + (r / s)^2 / nu) - n log s``
+
+with ``s = s0`` or, with ``noise_scale=True``, ``s = s0 exp(log_s)`` where
+``log_s`` is sampled too (uniform in [-7, 7]): an unknown common factor on the
+stated sigmas.  Priors are uniform within each parameter's bounds, or
+log-uniform (density 1/x) on request; a log-uniform parameter whose lower
+bound is 0 is bounded below by ``1e-8 x`` its upper bound.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import BrdfError
+from .models import Model, get_model
+from .params import Layout
+
+LIKELIHOODS = {"gaussian": "Gaussian with the data's sigma", "student": "Student-t, nu = 4 (outliers)"}
+PRIORS = ("uniform", "loguniform")
+NU = 4.0
+LOG_S_MAX = 7.0
+QUANTILES = (2.5, 16.0, 50.0, 84.0, 97.5)
+NOISE = "noise_scale"
+
+
+# --- options (checked once, at the edge) -------------------------------------------------------
+def parse_priors(items) -> dict:
+    """``["ks=loguniform", "roughness=uniform"]`` -> ``{"ks": "loguniform", ...}``."""
+    out = {}
+    for item in items or ():
+        name, sep, kind = (t.strip() for t in str(item).partition("="))
+        if not sep or not name:
+            raise BrdfError(f"prior '{item}': expected NAME=uniform or NAME=loguniform")
+        if kind not in PRIORS:
+            raise BrdfError(f"prior '{item}': unknown prior '{kind}' (known: {', '.join(PRIORS)})")
+        if name in out:
+            raise BrdfError(f"prior of '{name}' is given twice")
+        out[name] = kind
+    return out
+
+
+def _check_walkers(walkers, n_dim, what):
+    if walkers is None:
+        return
+    if walkers <= 0:
+        raise BrdfError(f"--walkers must be positive, not {walkers}")
+    if walkers < 2 * n_dim:
+        raise BrdfError(f"--walkers {walkers} is too few for {n_dim} parameters{what}: "
+                        f"the ensemble sampler needs at least {2 * n_dim}")
+
+
+def check_options(walkers, steps, model, likelihood="gaussian", priors=()) -> None:
+    """Validate MCMC options before any work; raises :class:`BrdfError` with one-line messages.
+
+    The walker count is checked against the parameters of one channel here
+    (the channel count is not known yet) and again in :func:`sample`.
+    """
+    model = get_model(model)
+    _check_walkers(walkers, Layout(model, 1).size, " (one channel)")
+    if steps is None or steps <= 0:
+        raise BrdfError(f"--steps must be positive, not {steps}")
+    if likelihood not in LIKELIHOODS:
+        raise BrdfError(f"unknown likelihood '{likelihood}' (known: {', '.join(LIKELIHOODS)})")
+    pri = priors if isinstance(priors, dict) else parse_priors(priors)
+    names = [s.name for s in model.params]
+    for name, kind in pri.items():
+        if name not in names:
+            raise BrdfError(f"prior of '{name}': '{model.name}' has no such parameter (it has {', '.join(names)})")
+        if kind == "loguniform" and model.spec(name).upper <= 0:
+            raise BrdfError(f"prior of '{name}': loguniform needs a positive upper bound")
+
+
+def default_walkers(n_dim: int) -> int:
+    """4 x the dimension, even, at least 8."""
+    w = max(8, 4 * n_dim)
+    return w + (w % 2)
+
+
+# --- the log-probability ----------------------------------------------------------------------------
+def _spec(model: Model, n_channels: int):
+    from .fitting import Spec
+
+    return Spec(model, n_channels, "wls", 1.0)
+
+
+def _bounds(layout: Layout, kinds: tuple):
+    lo, hi = layout.lower.copy(), layout.upper.copy()
+    log = np.array([k == "loguniform" for k in kinds])
+    lo = np.where(log, np.maximum(lo, hi * 1e-8), lo)
+    return lo, hi, log
+
+
+@functools.lru_cache(maxsize=None)
+def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
+    """Jitted ``(thetas (W, D), data, s0, n_used) -> log p (W,)``; cached per spec and options."""
+    from .fitting import residuals
+
+    layout = spec.layout
+    p = layout.size
+    lo, hi, log = _bounds(layout, kinds)
+
+    def one(theta, d, s0, n_used):
+        x = theta[:p]
+        inside = jnp.all((x >= lo) & (x <= hi))
+        xs = jnp.clip(x, lo, hi)  # the model is only ever evaluated inside its box
+        if noise_scale:
+            ls = theta[p]
+            inside = inside & (jnp.abs(ls) <= LOG_S_MAX)
+            ls = jnp.clip(ls, -LOG_S_MAX, LOG_S_MAX)
+        else:
+            ls = 0.0
+        s = s0 * jnp.exp(ls)
+        z = residuals(spec, xs, d) / s  # padded rows have weight 0: z = 0 adds nothing
+        if likelihood == "student":
+            ll = -0.5 * (NU + 1.0) * jnp.sum(jnp.log1p(z * z / NU))
+        else:
+            ll = -0.5 * jnp.sum(z * z)
+        ll = ll - n_used * jnp.log(s)
+        lp = -jnp.sum(jnp.where(log, jnp.log(jnp.where(log, xs, 1.0)), 0.0))
+        out = ll + lp
+        return jnp.where(inside & jnp.isfinite(out), out, -jnp.inf)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+
+
+@functools.lru_cache(maxsize=None)
+def _predict_fn(spec):
+    from .fitting import predict
+
+    return jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None)))
+
+
+class _Problem:
+    """The data and the compiled log-probability of one posterior."""
+
+    def __init__(self, samples, fit_result, noise_scale, likelihood, priors):
+        from .fitting import prepare_data, residuals
+
+        model = get_model(fit_result.model)
+        self.spec = _spec(model, samples.n_channels)
+        self.layout = self.spec.layout
+        if len(fit_result.x) != self.layout.size:
+            raise BrdfError(f"the fit has {len(fit_result.x)} parameters but '{model.name}' with "
+                            f"{samples.n_channels} channels has {self.layout.size}: wrong sample file for this fit?")
+        priors = priors or {}
+        names = [s.name for s in model.params]
+        for name in priors:
+            if name not in names:
+                raise BrdfError(f"prior of '{name}': '{model.name}' has no such parameter (it has {', '.join(names)})")
+        self.kinds = tuple(priors.get(s.name, "uniform") for s, n in zip(model.params, self.layout.sizes)
+                           for _ in range(n))
+        self.noise_scale = noise_scale
+        self.d = {k: jnp.asarray(v) for k, v in prepare_data(samples, "wls").items()}
+        self.n_used = int(samples.mask.sum())
+        self.x_fit = np.asarray(fit_result.x, float)
+        if samples.sigma is not None:
+            self.s0 = 1.0
+        else:
+            r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
+            self.s0 = float(math.sqrt(max(r @ r, 1e-300) / max(self.n_used - self.layout.size, 1)))
+        self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
+        self.labels = self.layout.labels + ((NOISE,) if noise_scale else ())
+        self.n_dim = len(self.labels)
+        self.stderr = np.sqrt(np.abs(np.diagonal(np.asarray(fit_result.cov, float))))  # nan at a bound
+
+    def __call__(self, thetas):
+        return np.asarray(self.fn(jnp.asarray(thetas), self.d, self.s0, self.n_used))
+
+    def initial_ball(self, walkers, rng):
+        """Walkers in a small ball about the optimum, strictly inside the bounds."""
+        lo, hi, _ = _bounds(self.layout, self.kinds)
+        span = hi - lo
+        span = np.where(np.isfinite(span), span, 1.0)
+        sd = np.where(np.isfinite(self.stderr) & (self.stderr > 0), 0.1 * self.stderr, 1e-4 * span)
+        sd = np.minimum(sd, 1e-2 * span)
+        x = self.x_fit + sd * rng.standard_normal((walkers, len(sd)))
+        x = np.clip(x, lo + 1e-6 * span, hi - 1e-6 * span)
+        if self.noise_scale:
+            x = np.concatenate([x, 1e-3 * rng.standard_normal((walkers, 1))], axis=1)
+        return x
+
+
+# --- sampling -------------------------------------------------------------------------------------
+def _summary(layout: Layout, flat: np.ndarray, noise_scale: bool) -> dict:
+    p = layout.size
+    stats = {"mean": flat.mean(0), "std": flat.std(0, ddof=1)}
+    for q, v in zip(QUANTILES, np.percentile(flat, QUANTILES, axis=0)):
+        stats[f"q{q:g}"] = v
+    out = {}
+    for key, vec in stats.items():
+        for name, val in layout.to_json(vec[:p]).items():
+            out.setdefault(name, {})[key] = val
+    if noise_scale:
+        s = np.exp(flat[:, p])
+        out[NOISE] = {"mean": float(s.mean()), "std": float(s.std(ddof=1)),
+                      **{f"q{q:g}": float(v) for q, v in zip(QUANTILES, np.percentile(s, QUANTILES))}}
+    return out
+
+
+def _diagnostics(sampler, steps):
+    import emcee
+
+    tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
+    tmax = float(np.nanmax(tau)) if np.isfinite(tau).any() else math.inf
+    tmin = float(np.nanmin(tau)) if np.isfinite(tau).any() else 1.0
+    long_enough = bool(math.isfinite(tmax) and steps >= 50 * tmax)
+    burn = min(steps // 2, int(math.ceil(2 * tmax))) if math.isfinite(tmax) else steps // 4
+    thin = max(1, int(0.5 * tmin))
+    if long_enough:
+        msg = f"chain long enough: {steps} steps are {steps / tmax:.0f} autocorrelation times (emcee's rule: >= 50)"
+    elif math.isfinite(tmax):
+        msg = (f"chain too short: {steps} steps are only {steps / tmax:.1f} autocorrelation times (tau up to "
+               f"{tmax:.1f}); emcee's rule of 50 tau needs about {int(math.ceil(50 * tmax))} steps")
+    else:
+        msg = f"chain too short: the autocorrelation time could not be estimated from {steps} steps"
+    return tau, burn, thin, long_enough, msg
+
+
+def sample(samples, fit_result, walkers=None, steps=2000, seed=0, noise_scale=False, likelihood="gaussian",
+           priors=None, progress=True, chain_path=None) -> dict:
+    """Sample the posterior about ``fit_result``'s optimum; returns a JSON-ready dict.
+
+    Keys: ``posterior`` ({param: {mean, std, q2.5, q16, q50, q84, q97.5}}, lists per
+    channel for colour parameters), ``mcmc`` (walkers, steps, burn_in, thin,
+    acceptance_fraction, autocorr_time, long_enough, message) and, when
+    ``chain_path`` is given, ``chain`` (the path of the saved ``.npz``: the full chain
+    (steps, walkers, dim), the burnt-in thinned ``flat`` chain, ``log_prob``, ``labels``).
+    """
+    import emcee
+
+    model = get_model(fit_result.model)
+    priors = parse_priors(priors) if not isinstance(priors, dict) else priors
+    check_options(walkers, steps, model, likelihood, priors)
+    prob = _Problem(samples, fit_result, noise_scale, likelihood, priors)
+    _check_walkers(walkers, prob.n_dim, f" ({samples.n_channels} channels{', noise scale' if noise_scale else ''})")
+    walkers = walkers or default_walkers(prob.n_dim)
+    rng = np.random.default_rng(seed)
+    p0 = prob.initial_ball(walkers, rng)
+    sampler = emcee.EnsembleSampler(walkers, prob.n_dim, prob, vectorize=True)
+    sampler.random_state = np.random.RandomState(seed).get_state()
+    t0 = time.perf_counter()
+    sampler.run_mcmc(p0, steps, progress=progress)
+    seconds = time.perf_counter() - t0
+    tau, burn, thin, long_enough, msg = _diagnostics(sampler, steps)
+    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
+    out = {
+        "posterior": _summary(prob.layout, flat, noise_scale),
+        "mcmc": {"walkers": int(walkers), "steps": int(steps), "burn_in": int(burn), "thin": int(thin),
+                 "acceptance_fraction": float(np.mean(sampler.acceptance_fraction)),
+                 "autocorr_time": [float(t) if np.isfinite(t) else None for t in tau],
+                 "long_enough": long_enough, "message": msg, "likelihood": likelihood,
+                 "noise_scale": bool(noise_scale), "priors": dict(priors), "labels": list(prob.labels),
+                 "seed": int(seed), "seconds": seconds},
+    }
+    if chain_path:
+        from .atomic import atomic_path
+
+        with atomic_path(chain_path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, chain=sampler.get_chain(), flat=flat, log_prob=sampler.get_log_prob(),
+                         labels=np.array(prob.labels), x_fit=prob.x_fit, burn_in=burn, thin=thin)
+        out["chain"] = os.path.abspath(chain_path)
+    return out
+
+
+def print_summary(post: dict) -> None:
+    """A short table of the posterior to stdout."""
+    rows = []
+    for name, st in post["posterior"].items():
+        vals = {k: np.atleast_1d(v) for k, v in st.items()}
+        for c in range(len(vals["mean"])):
+            lab = name if len(vals["mean"]) == 1 else f"{name}[{c}]"
+            rows.append((lab, *(float(vals[k][c]) for k in ("mean", "std", "q2.5", "q50", "q97.5"))))
+    width = max([len(r[0]) for r in rows] + [9])
+    print(f"posterior (MCMC)\n  {'parameter':<{width}} {'mean':>11} {'std':>10} {'2.5%':>11} {'median':>11} "
+          f"{'97.5%':>11}")
+    for r in rows:
+        print(f"  {r[0]:<{width}} {r[1]:>11.5g} {r[2]:>10.3g} {r[3]:>11.5g} {r[4]:>11.5g} {r[5]:>11.5g}")
+    m = post["mcmc"]
+    print(f"  walkers {m['walkers']}   steps {m['steps']}   burn-in {m['burn_in']}   thin {m['thin']}   "
+          f"acceptance {m['acceptance_fraction']:.2f}")
+    print(f"  {m['message']}")
+
+
+# --- posterior predictions and speed ---------------------------------------------------------------
+def predict_draws(model, thetas, samples):
+    """Model values (K, N, C) at ``samples``' directions for K parameter vectors (noise column ignored)."""
+    from .fitting import prepare_data
+
+    spec = _spec(get_model(model), samples.n_channels)
+    d = {k: jnp.asarray(v) for k, v in prepare_data(samples, "wls").items()}
+    thetas = np.asarray(thetas, float)[:, : spec.layout.size]
+    return np.asarray(_predict_fn(spec)(jnp.asarray(thetas), d))[:, : samples.n]
+
+
+def logprob_benchmark(samples, fit_result, walkers=32, repeat=20) -> dict:
+    """Log-probability evaluations per second: one vmapped call, a per-walker Python loop, the model alone.
+
+    ``model_only`` times the vmapped model prediction without the likelihood:
+    the limit the vectorised log-probability can approach.
+    """
+    prob = _Problem(samples, fit_result, False, "gaussian", {})
+    rng = np.random.default_rng(0)
+    thetas = prob.initial_ball(walkers, rng)
+    single = [jnp.asarray(t[None]) for t in thetas]
+    pred = _predict_fn(prob.spec)
+    xs = jnp.asarray(thetas)
+
+    def timed(f, n_evals):
+        f()  # compile
+        t0 = time.perf_counter()
+        for _ in range(repeat):
+            f()
+        return repeat * n_evals / (time.perf_counter() - t0)
+
+    vec = timed(lambda: prob(thetas), walkers)
+    loop = timed(lambda: [np.asarray(prob.fn(t, prob.d, prob.s0, prob.n_used)) for t in single], walkers)
+    limit = timed(lambda: pred(xs, prob.d).block_until_ready(), walkers)
+    return {"walkers": walkers, "n_samples": samples.n, "vectorized": vec, "per_walker": loop, "model_only": limit,
+            "device": str(jax.devices()[0])}
+
+
+__all__ = ["LIKELIHOODS", "PRIORS", "check_options", "logprob_benchmark", "parse_priors", "predict_draws",
+           "print_summary", "sample"]

@@ -1,0 +1,227 @@
+"""Fitting engine: recovery of known truth, bounds, multi-start, gradients, backends, batch, CLI."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+
+import brdffit
+from brdffit import fitting, io, synth
+from brdffit.errors import BrdfError
+
+DATA = os.path.join(ROOT, "data_synthetic")
+MATERIALS = sorted(f[:-11] for f in os.listdir(DATA) if f.endswith(".truth.json"))
+
+
+def truth_of(name):
+    with open(os.path.join(DATA, name + ".truth.json")) as f:
+        return json.load(f)
+
+
+def flat_truth(model, params, n_channels):
+    layout = brdffit.Layout(brdffit.get_model(model), n_channels)
+    return layout.flatten({k: np.broadcast_to(np.asarray(v, float), (n_channels,)) if isinstance(v, list) else v
+                           for k, v in params.items()})
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+def test_recovers_bundled_material_within_uncertainty(name):
+    t = truth_of(name)
+    s = io.load_samples(os.path.join(DATA, name + ".csv"))
+    r = fitting.fit(s, t["model"])
+    assert r.converged, r.message
+    want = flat_truth(t["model"], t["params"], s.n_channels)
+    sd = np.array([np.nan if v is None else v for v in _flat(r.stderr)])
+    z = np.abs(r.x - want) / sd
+    assert np.all(z < 5), dict(zip(r.labels, z))
+    assert 0.7 < r.loss < 1.4  # reduced chi-square of a correct model with correct sigmas
+
+
+def _flat(d):
+    out = []
+    for k in d:
+        v = d[k]
+        out += v if isinstance(v, list) else [v]
+    return out
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+def test_recovers_noise_free_truth_tightly(name):
+    t = truth_of(name)
+    g = dict(t["geometry"])
+    geometry = g.pop("name")
+    s, _ = synth.generate(t["model"], t["params"], geometry, seed=t["seed"], **g)
+    r = fitting.fit(s, t["model"])
+    want = flat_truth(t["model"], t["params"], s.n_channels)
+    np.testing.assert_allclose(r.x, want, rtol=2e-5, atol=1e-7)
+
+
+def _synthetic(model, params, n=600, noise=0.0, seed=0, geometry="hemisphere", floor=0.0):
+    inst = synth.Instrument(gain=noise, floor=floor) if noise or floor else None
+    s, _ = synth.generate(model, params, geometry, seed=seed, noise=inst, n=n)
+    return s
+
+
+@pytest.mark.parametrize("optimizer", ["varpro", "lm", "optimistix-lm"])
+def test_optimum_on_a_bound_in_few_steps(optimizer):
+    s = _synthetic("cook_torrance", {"kd": 0.0, "f0": 0.5, "roughness": 0.4})
+    r = fitting.fit(s, "cook_torrance", optimizer=optimizer)
+    assert r.params["kd"] == pytest.approx(0.0, abs=1e-6)
+    assert r.params["roughness"] == pytest.approx(0.4, rel=1e-5)
+    assert "kd" in r.at_bound and r.to_json()["stderr"]["kd"] is None
+    # our solvers project onto the box: a few steps.  The sine transform that optimistix needs makes the
+    # cost quadratic in u at the bound, so it approaches it linearly (measured: ~200 steps to 1e-8).
+    assert r.iterations <= (30 if optimizer in ("varpro", "lm") else 200), r.iterations
+
+
+def test_multistart_finds_what_a_single_start_misses():
+    """A sharp GGX lobe seen by 300 random samples: the data-driven start falls into a false minimum."""
+    truth = {"kd": 0.5, "f0": 0.5, "alpha_x": 0.15, "alpha_y": 0.3}
+    s = synth.generate("ggx", truth, "hemisphere", seed=1, n=300)[0]
+    single = fitting.fit(s, "ggx")
+    multi = fitting.fit(s, "ggx", starts=16, seed=0)
+    assert single.loss > 1e-3  # stuck: noise-free data, yet a large residual
+    assert multi.loss < 1e-20
+    np.testing.assert_allclose(multi.x, flat_truth("ggx", truth, 1), rtol=1e-6)
+    assert len(multi.extra["start_costs"]) == 16
+
+
+@pytest.mark.parametrize("loss", list(fitting.LOSSES))
+def test_loss_gradient_matches_finite_differences(loss):
+    s = _synthetic("ggx", {"kd": 0.2, "f0": 0.3, "alpha_x": 0.2, "alpha_y": 0.4}, n=300, noise=0.05)
+    spec = fitting.Spec(brdffit.get_model("ggx"), 1, loss, 0.5)
+    d = {k: jnp.asarray(v) for k, v in fitting.prepare_data(s, loss).items()}
+
+    def cost(x):
+        r = fitting.residuals(spec, x, d)
+        return 0.5 * r @ r
+
+    x = jnp.array([0.25, 0.35, 0.25, 0.3])
+    g = np.asarray(jax.grad(cost)(x))
+    h = 1e-6
+    fd = np.array([(cost(x.at[i].add(h)) - cost(x.at[i].add(-h))) / (2 * h) for i in range(4)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max())
+
+
+ALL_BACKENDS = [o for o in fitting.OPTIMIZERS if o != "auto"]
+
+
+@pytest.mark.parametrize("optimizer", ALL_BACKENDS)
+def test_every_backend_recovers_easy_truth(optimizer):
+    truth = {"kd": [0.5, 0.3], "f0": [0.05, 0.1], "roughness": 0.35}
+    s = _synthetic("cook_torrance", truth, n=300)
+    r = fitting.fit(s, "cook_torrance", optimizer=optimizer, max_steps=200)
+    assert r.optimizer == optimizer
+    np.testing.assert_allclose(r.x, flat_truth("cook_torrance", truth, 2), rtol=2e-3, atol=2e-4)
+    for key in ("model", "params", "stderr", "loss", "rmse", "n_samples", "optimizer", "seconds", "converged"):
+        assert key in r.to_json()
+
+
+def test_uncertainty_without_sigma_is_scaled_by_reduced_chi_square():
+    s = _synthetic("lambert+ggx", {"lambert.albedo": 0.4, "ggx.f0": 0.5, "ggx.alpha_x": 0.3, "ggx.alpha_y": 0.3},
+                   n=2000, floor=0.01, seed=5)
+    with_sigma = fitting.fit(s, "lambert+ggx")
+    without = fitting.fit(brdffit.SampleSet(s.wi, s.wo, s.values), "lambert+ggx")
+    for k in ("lambert.albedo", "ggx.alpha_x"):
+        assert without.stderr[k] == pytest.approx(with_sigma.stderr[k], rel=0.25)
+    # the stderr is honest: repeated noisy data sets scatter by about that much
+    xs = [fitting.fit(_synthetic("lambert+ggx", {"lambert.albedo": 0.4, "ggx.f0": 0.5, "ggx.alpha_x": 0.3,
+                                                 "ggx.alpha_y": 0.3}, n=2000, floor=0.01, seed=10 + i),
+                      "lambert+ggx").params["ggx.alpha_x"] for i in range(12)]
+    assert np.std(xs, ddof=1) == pytest.approx(with_sigma.stderr["ggx.alpha_x"], rel=0.6)
+
+
+def test_warns_when_anisotropy_is_not_identifiable_in_plane():
+    """In the plane of incidence h.y = 0: Ward's lobe sees alpha_y only through ks / alpha_y."""
+    s, _ = synth.generate("ward", {"kd": 0.1, "ks": 0.5, "alpha_x": 0.2, "alpha_y": 0.3}, "inplane", seed=0,
+                          noise=synth.Instrument(gain=0.01))
+    r = fitting.fit(s, "ward")
+    assert any("alpha_y" in w and "ks" in w and "not identifiable" in w for w in r.warnings), r.warnings
+    full, _ = synth.generate("ward", {"kd": 0.1, "ks": 0.5, "alpha_x": 0.2, "alpha_y": 0.3}, "gonio", seed=0,
+                             noise=synth.Instrument(gain=0.01))
+    assert not fitting.fit(full, "ward").warnings
+
+
+def test_batch_matches_single_fits():
+    sets = [_synthetic("ggx", {"kd": 0.1 * i, "f0": 0.4, "alpha_x": 0.1 + 0.1 * i, "alpha_y": 0.3}, n=300 + 50 * i,
+                       noise=0.02, seed=i) for i in range(3)]
+    batch = fitting.fit_batch(sets, "ggx", progress=False)
+    for s, b in zip(sets, batch):
+        single = fitting.fit(s, "ggx")
+        np.testing.assert_allclose(b.x, single.x, rtol=1e-5, atol=1e-7)
+
+
+def test_batch_shards_across_host_devices(tmp_path):
+    code = (
+        "import jax, numpy as np, brdffit\n"
+        "from brdffit import fitting, synth\n"
+        "assert len(jax.devices()) == 2, jax.devices()\n"
+        "sets = [synth.generate('ggx', {'f0': 0.5, 'alpha_x': 0.1 + 0.05 * i}, 'hemisphere', seed=i, n=300)[0]"
+        " for i in range(4)]\n"
+        "rs = fitting.fit_batch(sets, 'ggx', progress=False, chunk=4)\n"
+        "ones = fitting.fit_batch(sets, 'ggx', progress=False, chunk=4, shard=False)\n"
+        "print(max(abs(a.x - b.x).max() for a, b in zip(rs, ones)))\n")
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "BRDFFIT_NO_CACHE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout.strip()) < 1e-9  # sharded over 2 devices = one device
+
+
+def test_api_errors():
+    s = _synthetic("lambert", {"albedo": 0.5}, n=10)
+    with pytest.raises(BrdfError, match="unknown optimizer 'newton'"):
+        fitting.fit(s, "lambert", optimizer="newton")
+    with pytest.raises(BrdfError, match="unknown loss 'l7'"):
+        fitting.fit(s, "lambert", loss="l7")
+    with pytest.raises(BrdfError, match="too few for the 4 parameters"):
+        fitting.fit(s.subset(slice(0, 3)), "ggx")
+
+
+def test_cli_fit_writes_result_and_compares_models(tmp_path):
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", os.path.join(DATA, "red_plastic.csv"), "--model", "cook_torrance,lambert,ggx", "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert "best by BIC: cook_torrance" in r.stdout
+    js = json.loads(out.read_text())
+    assert js["model"] == "cook_torrance" and len(js["fits"]) == 3
+    for key in ("model", "params", "stderr", "loss", "rmse", "n_samples", "optimizer", "seconds", "converged"):
+        assert key in js
+    assert js["params"]["roughness"] == pytest.approx(0.45, abs=0.005)
+
+
+def test_cli_batch_folder(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    for i in range(3):
+        s = _synthetic("lambert+ggx", {"ggx.alpha_x": 0.1 + 0.1 * i}, n=200, noise=0.01, seed=i)
+        io.write_csv(src / f"m{i}.csv", s)
+    r = run_cli("fit", src, "--model", "lambert+ggx", "-o", tmp_path / "out", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert sorted(os.listdir(tmp_path / "out")) == ["m0.fit.json", "m1.fit.json", "m2.fit.json", "summary.csv"]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--optimizer", "newton"], "unknown optimizer 'newton'"),
+    (["--loss", "l7"], "unknown loss 'l7'"),
+    (["--model", "glass"], "unknown model 'glass'"),
+    (["--starts", "0"], "--starts must be at least 1"),
+])
+def test_cli_bad_options(args, needle, tmp_path):
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", os.path.join(DATA, "red_plastic.csv"), *args, "-o", out)
+    assert r.returncode == 2 and needle in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_cli_too_few_samples(tmp_path):
+    f = tmp_path / "few.csv"
+    f.write_text("theta_i,phi_i,theta_o,phi_o,value\n10,0,20,180,0.3\n20,0,30,180,0.3\n30,0,40,180,0.4\n")
+    r = run_cli("fit", f, "--model", "ggx", "-o", tmp_path / "fit.json")
+    assert r.returncode == 2 and "too few for the 4 parameters" in r.stderr and "few.csv" in r.stderr

@@ -1,0 +1,142 @@
+"""Posterior sampling (emcee): truth recovery, agreement with Gauss-Newton, coverage, CLI and plots."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from brdffit import fitting, mcmc, synth
+from brdffit.errors import BrdfError
+
+from conftest import run_cli
+
+NOISE = synth.Instrument(gain=0.02, floor=0.002)
+
+
+def _oren(seed, n=150, albedo=0.5, sigma=0.5):
+    s, _ = synth.generate("oren_nayar", {"albedo": albedo, "sigma": sigma}, "hemisphere", seed=seed, noise=NOISE, n=n)
+    return s
+
+
+@pytest.fixture(scope="module")
+def one():
+    s = _oren(7, n=300)
+    r = fitting.fit(s, "oren_nayar")
+    post = mcmc.sample(s, r, walkers=10, steps=800, seed=3, progress=False)
+    return s, r, post
+
+
+def test_posterior_near_truth_and_gauss_newton(one):
+    s, r, post = one
+    p = post["posterior"]
+    for name, truth in (("albedo", 0.5), ("sigma", 0.5)):
+        assert abs(p[name]["mean"] - truth) < 4 * p[name]["std"]
+        assert p[name]["std"] == pytest.approx(r.stderr[name], rel=0.3)
+        assert p[name]["q2.5"] < p[name]["q16"] < p[name]["q50"] < p[name]["q84"] < p[name]["q97.5"]
+    m = post["mcmc"]
+    assert 0.2 < m["acceptance_fraction"] < 0.9
+    assert len(m["autocorr_time"]) == 2 and m["walkers"] == 10 and m["steps"] == 800
+    assert m["long_enough"] == (800 >= 50 * max(m["autocorr_time"]))
+    if not m["long_enough"]:
+        assert "too short" in m["message"] and "steps" in m["message"]
+
+
+def test_same_seed_same_chain(one):
+    s, r, post = one
+    again = mcmc.sample(s, r, walkers=10, steps=800, seed=3, progress=False)
+    assert again["posterior"] == post["posterior"]
+
+
+def test_noise_scale_student_and_no_sigma():
+    s = _oren(11, n=200)
+    r = fitting.fit(s, "oren_nayar")
+    post = mcmc.sample(s, r, walkers=12, steps=400, seed=0, noise_scale=True, progress=False)
+    assert post["posterior"]["noise_scale"]["mean"] == pytest.approx(1.0, abs=0.25)  # the stated sigma is right
+    st = mcmc.sample(s, r, walkers=10, steps=300, seed=0, likelihood="student", progress=False,
+                     priors={"sigma": "loguniform"})
+    assert abs(st["posterior"]["albedo"]["mean"] - 0.5) < 0.02
+    bare = type(s)(s.wi, s.wo, s.values)  # no sigma: the fit's residual scale sets the likelihood's
+    rb = fitting.fit(bare, "oren_nayar")
+    pb = mcmc.sample(bare, rb, walkers=10, steps=400, seed=0, progress=False)
+    assert pb["posterior"]["albedo"]["std"] == pytest.approx(rb.stderr["albedo"], rel=0.35)
+
+
+def test_coverage():
+    """68% and 95% intervals cover the truth at about those rates (20 data sets)."""
+    hit68 = hit95 = total = 0
+    sets = [_oren(100 + k, n=100) for k in range(20)]
+    for s, r in zip(sets, fitting.fit_batch(sets, "oren_nayar", progress=False)):
+        p = mcmc.sample(s, r, walkers=8, steps=300, seed=1, progress=False)["posterior"]
+        for name in ("albedo", "sigma"):
+            q = p[name]
+            hit68 += q["q16"] <= 0.5 <= q["q84"]
+            hit95 += q["q2.5"] <= 0.5 <= q["q97.5"]
+            total += 1
+    assert 0.45 <= hit68 / total <= 0.9
+    assert hit95 / total >= 0.8
+
+
+@pytest.mark.parametrize("kw, text", [
+    (dict(walkers=0), "walkers must be positive"),
+    (dict(walkers=3), "too few"),
+    (dict(steps=0), "steps must be positive"),
+    (dict(likelihood="cauchy"), "unknown likelihood"),
+    (dict(priors=["sigma"]), "expected NAME=uniform"),
+    (dict(priors=["sigma=normal"]), "unknown prior"),
+    (dict(priors=["nope=uniform"]), "no such parameter"),
+])
+def test_bad_options(kw, text):
+    args = dict(walkers=None, steps=100, model="oren_nayar", likelihood="gaussian", priors=[]) | kw
+    with pytest.raises(BrdfError, match=text):
+        mcmc.check_options(**args)
+
+
+def test_walkers_rechecked_with_channels():
+    s, _ = synth.generate("oren_nayar", {"albedo": [0.5, 0.4, 0.3], "sigma": 0.5}, "hemisphere", seed=0,
+                          noise=NOISE, n=100)
+    r = fitting.fit(s, "oren_nayar")
+    mcmc.check_options(4, 100, "oren_nayar")  # 2 parameters for one channel: fine
+    with pytest.raises(BrdfError, match="too few for 4 parameters"):
+        mcmc.sample(s, r, walkers=4, steps=10, progress=False)
+
+
+def test_cli_bad_walkers(tmp_path):
+    f = tmp_path / "s.csv"
+    synth.write_generated(f, *synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=50))
+    p = run_cli("fit", f, "--model", "lambert", "--mcmc", "--walkers", "0")
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "walkers" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_cli_fit_mcmc_and_plots(tmp_path, capsys):
+    from cli.main import main
+
+    f = tmp_path / "s.csv"
+    s, _ = synth.generate("oren_nayar", {"albedo": 0.5, "sigma": 0.5}, "inplane", seed=0, noise=NOISE,
+                          theta_i_step=30.0, theta_o_step=5.0)
+    synth.write_generated(f, s, _)
+    out = tmp_path / "FIT.json"
+    assert main(["fit", str(f), "--model", "oren_nayar", "--mcmc", "--steps", "300", "-q", "-o", str(out)]) == 0
+    js = json.loads(out.read_text())
+    assert {"posterior", "mcmc", "chain", "source"} <= set(js)
+    assert os.path.exists(js["chain"])
+    assert "posterior (MCMC)" in capsys.readouterr().out
+    for kind in ("corner", "trace", "slices"):
+        png = tmp_path / f"{kind}.png"
+        assert main(["plot", str(out), "--kind", kind, "-o", str(png)]) == 0
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    assert main(["plot", str(out), "--kind", "pie", "-o", str(tmp_path / "x.png")]) == 2
+    assert "unknown plot kind" in capsys.readouterr().err
+    bare = tmp_path / "NOCHAIN.json"
+    bare.write_text(json.dumps({k: v for k, v in js.items() if k != "chain"}))
+    assert main(["plot", str(bare), "--kind", "corner", "-o", str(tmp_path / "y.png")]) == 2
+    assert "no MCMC chain" in capsys.readouterr().err
+    assert not (tmp_path / "y.png").exists()
+
+
+def test_benchmark(one):
+    s, r, _ = one
+    b = mcmc.logprob_benchmark(s, r, walkers=16, repeat=3)
+    assert b["vectorized"] > 0 and b["per_walker"] > 0 and b["model_only"] > 0
