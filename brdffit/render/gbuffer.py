@@ -8,8 +8,8 @@ where the material reads them (:class:`Needs`):
 ======================  ==============================================================
 target                  written when
 ======================  ==============================================================
-tangent, bitangent      the model is anisotropic (measured: building them doubles the
-                        G-buffer cost; isotropic models get a frame built from the
+tangent, bitangent      the model is anisotropic (6 planes of 13; measured here 1.05-1.2x
+                        the geometry pass; isotropic models get a frame built from the
                         normal in the lighting pass, and their value does not depend on it)
 colour                  an object has an albedo map (values multiply the diffuse colour)
 specular                an object has a specular map (multiplies the specular colour)
@@ -17,8 +17,9 @@ roughness               an object has a roughness map and the model a roughness
 ======================  ==============================================================
 
 UVs are computed only for textured objects, and consumed here.  Every target
-is a struct of ``[H, W]`` planes (``nx, ny, nz`` and so on) plus a coverage
-``mask``; background pixels hold zeros.
+is a struct of planes (``nx, ny, nz`` and so on) plus a coverage ``mask``,
+each ``[T, 64]``: only the T tiles of 8x8 pixels that the scene may cover
+are held (see :mod:`brdffit.render.raster`); uncovered pixels hold zeros.
 """
 
 from __future__ import annotations
@@ -128,18 +129,23 @@ class Needs:
 class GBuffer:
     """The geometry pass's output, cached by :class:`~brdffit.render.Renderer` between frames.
 
-    planes : name -> ``[H, W]`` array (``mask`` and the planes of each target in ``targets``)
+    planes : name -> ``[T, 64]`` array over the tiles listed in ``tiles``
+        (``mask`` and the planes of each target in ``targets``); use :meth:`image`
+        or :meth:`target` for ``[H, W]`` images
+    tiles : the 8x8 tiles held, row-major ids, sorted; padded with the dummy id ``n_tiles``
     size : (width, height)
     bound : box of (n, -n.p) over covered pixels, for the lighting pass's light culling
     capacities : the rasterizer's work-item capacity per object (0 for analytic shapes);
-        pass them back to :func:`geometry_pass` so the next frame reuses the compiled kernels
+        pass them back to :func:`geometry_pass`, with ``len(tiles)``, so that the next
+        frame reuses the compiled kernels
     """
 
-    planes: Mapping[str, jax.Array]
+    planes: Mapping[str, jax.Array] = dataclasses.field(repr=False)
+    tiles: np.ndarray = dataclasses.field(repr=False)
     size: tuple[int, int]
     camera: Camera
     needs: Needs
-    bound: np.ndarray
+    bound: np.ndarray = dataclasses.field(repr=False)
     capacities: tuple[int, ...] = ()
 
     @property
@@ -147,8 +153,27 @@ class GBuffer:
         return tuple(t for t, ps in TARGETS.items() if all(p in self.planes for p in ps))
 
     @property
+    def n_tiles(self) -> int:
+        return raster.tile_grid(self.size)[2]
+
+    @property
+    def tiles_used(self) -> int:
+        return int(np.sum(self.tiles < self.n_tiles))
+
+    def image(self, plane, fill=0) -> np.ndarray:
+        """A ``[T, 64]`` plane (this G-buffer's layout) as an ``[H, W]`` numpy image."""
+        w, h = self.size
+        ntx, nty, n_tiles = raster.tile_grid(self.size)
+        a = np.asarray(plane)
+        full = np.full((n_tiles + 1, raster.TILE * raster.TILE), fill, a.dtype)
+        full[self.tiles] = a
+        t = raster.TILE
+        return full[:n_tiles].reshape(nty, ntx, t, t).transpose(0, 2, 1, 3).reshape(nty * t, ntx * t)[:h, :w]
+
+    @functools.cached_property
     def mask(self) -> np.ndarray:
-        return np.asarray(self.planes["mask"])
+        """Coverage, ``[H, W]`` bool."""
+        return self.image(self.planes["mask"], False)
 
     @property
     def coverage(self) -> float:
@@ -158,28 +183,13 @@ class GBuffer:
     def nbytes(self) -> int:
         return sum(int(a.nbytes) for a in self.planes.values())
 
-    @property
-    def n_tiles(self) -> int:
-        w, h = self.size
-        return -(-w // raster.TILE) * -(-h // raster.TILE)
-
-    @functools.cached_property
-    def tiles(self) -> np.ndarray:
-        """Indices of the TILE x TILE tiles with coverage (row-major), for the compacted lighting pass."""
-        w, h = self.size
-        t = raster.TILE
-        m = np.zeros((-(-h // t) * t, -(-w // t) * t), bool)
-        m[:h, :w] = self.mask
-        occ = m.reshape(m.shape[0] // t, t, m.shape[1] // t, t).any(axis=(1, 3))
-        return np.flatnonzero(occ).astype(np.int32)
-
     def target(self, name: str) -> np.ndarray:
-        """One target as ``[H, W, 3]`` (or ``[H, W]`` for roughness), numpy."""
+        """One target as an ``[H, W, 3]`` image (``[H, W]`` for roughness), numpy."""
         if name not in TARGETS:
             raise BrdfError(f"unknown G-buffer target '{name}' (targets: {', '.join(TARGETS)})")
         if name not in self.targets:
             raise BrdfError(f"the G-buffer has no '{name}' target (it holds: {', '.join(self.targets)})")
-        ps = [np.asarray(self.planes[p]) for p in TARGETS[name]]
+        ps = [self.image(self.planes[p]) for p in TARGETS[name]]
         return ps[0] if len(ps) == 1 else np.stack(ps, axis=-1)
 
     def pixel(self, row: int, col: int) -> dict[str, np.ndarray]:
@@ -271,38 +281,52 @@ def _as_needs(needs, scene) -> Needs:
 
 
 def geometry_pass(scene, camera: Camera | None = None, size=(512, 512), needs=None, *,
-                  dtype=np.float32, capacities: tuple[int, ...] | None = None) -> GBuffer:
+                  dtype=np.float32, capacities: tuple[int, ...] | None = None, tile_capacity: int = 0,
+                  all_tiles: bool = False) -> GBuffer:
     """Fill the G-buffer of ``scene`` seen by ``camera`` at ``size`` = (width, height).
 
     ``needs`` is a :class:`Needs`, a model (its :meth:`Needs.of`), ``"all"`` or
     None (normal and position only).  float32 is the renderer's precision
-    (``dtype=np.float64`` exists for accuracy checks).
+    (``dtype=np.float64`` exists for accuracy checks).  ``capacities`` and
+    ``tile_capacity`` are lower bounds for the shapes (see :class:`GBuffer`);
+    ``all_tiles`` holds every tile, covered or not (for the benchmark).
     """
     scene = as_scene(scene)
     camera = camera or Camera()
     size = check_size(size)
     needs = _as_needs(needs, scene)
     caps = tuple(capacities or ())
-    objs, texs, used = [], [], []
+    # first which tiles each object may cover, then the kernels over their union
+    work = []
     for k, obj in enumerate(scene.objects):
+        m = obj.transform.matrix()
         maps = {"albedo": obj.albedo_map if needs.colour else None,
                 "specular": obj.specular_map if needs.specular else None,
                 "roughness": obj.roughness_map if needs.roughness else None}
         maps = {key: _texture_array(t, dtype) for key, t in maps.items() if t is not None}
-        m = obj.transform.matrix()
         if isinstance(obj.shape, Mesh):
-            planes, cap = raster.rasterize(obj.shape, camera, m, size, tangents=needs.tangents, uv=bool(maps),
-                                           dtype=dtype, capacity=caps[k] if k < len(caps) else 0)
+            bins = raster.MeshBins(obj.shape, camera, m, size, tangents=needs.tangents, uv=bool(maps),
+                                   dtype=dtype, capacity=caps[k] if k < len(caps) else 0)
+            work.append((obj, m, maps, bins, bins.tiles))
         else:
-            planes, cap = raster.cast(obj.shape, camera, m, size, tangents=needs.tangents, uv=bool(maps),
-                                      dtype=dtype), 0
-        objs.append(planes)
+            work.append((obj, m, maps, None, raster.analytic_tiles(obj.shape, camera, m, size)))
+    n_tiles = raster.tile_grid(size)[2]
+    held = np.arange(n_tiles, dtype=np.int32) if all_tiles else functools.reduce(np.union1d, [w[4] for w in work])
+    tiles = raster.pad_tiles(held, size, tile_capacity)
+    objs, texs, used = [], [], []
+    for obj, m, maps, bins, _ in work:
+        if bins is not None:
+            objs.append(bins.raster(tiles))
+            used.append(bins.capacity)
+        else:
+            objs.append(raster.cast(obj.shape, camera, m, size, tiles, tangents=needs.tangents, uv=bool(maps),
+                                    dtype=dtype))
+            used.append(0)
         texs.append(maps)
-        used.append(cap)
     if len(objs) == 1 and not (needs.colour or needs.specular or needs.roughness):
         out = dict(objs[0])
     else:
         out = dict(_assemble(tuple(objs), tuple(texs), needs=needs))
     bound = np.asarray(out.pop("bound"), np.float64)
     out.pop("t")
-    return GBuffer(out, size, camera, needs, bound, tuple(used))
+    return GBuffer(out, tiles, size, camera, needs, bound, tuple(used))

@@ -1,35 +1,42 @@
 """Geometry kernels: analytic ray casting of spheres and planes, and a tiled rasterizer for meshes.
 
-Every kernel writes struct-of-arrays planes, one ``[H, W]`` array per
-component (measured 3-10x faster in XLA on CPU than ``[..., 3]`` arrays), and
-takes camera and object transform as traced arrays, so a camera or object move
-never recompiles.  Output planes of one object::
+Every kernel works on the covered 8x8 tiles only: a plane is a
+``[tiles, 64]`` array (one row per tile, its pixels row-major), so empty
+tiles cost nothing in the geometry pass nor in the lighting pass, and no
+gather or scatter is needed between them.  Which tiles may be covered is
+decided before the kernels run: for spheres by a cone test of each tile
+against the bounding sphere, for planes by the screen box of the square,
+for meshes by binning.  Planes are struct of arrays, one array per
+component (measured 3-10x faster in XLA on CPU than ``[..., 3]`` arrays);
+camera and object transform are traced arrays, so moves never recompile.
+Output planes of one object::
 
     t                      ray distance to the hit (inf where missed), for depth compositing
     mask                   coverage
     nx ny nz, px py pz     normal and position (world)
     tx ty tz, bx by bz     tangent and bitangent (only when tangents are needed)
     u v                    texture coordinates (only for textured objects; consumed by the G-buffer)
+    bound                  box of (n, -n.p) over covered pixels, for light culling
 
 Mesh rasterization (the thesis renders meshes by rasterization, too):
 
 1. triangle setup (JAX): vertices to screen space; triangles facing away,
    behind the near plane, outside the view or between pixel centres are culled;
    normalized edge functions and a screen-linear 1/depth plane per triangle;
-2. binning (numpy): each surviving triangle goes to the 8x8 tiles its
-   bounding box overlaps; each tile's list is cut into work items of
-   ``ITEM`` triangles, so tiles with no coverage cost nothing and crowded
-   tiles cost in proportion to their triangles;
+2. binning (numpy): each surviving triangle goes to the tiles its bounding
+   box overlaps; each tile's list is cut into work items of ``ITEM``
+   triangles, so crowded tiles cost in proportion to their triangles;
 3. one dense fixed-shape kernel (JAX): items x ITEM triangles x 64 pixels,
    depth test by a max over packed (1/depth, triangle) int64 keys, items
    merged per tile with a sorted segment max;
 4. resolve (JAX): per pixel, the winning triangle's attributes, with
    perspective-correct barycentrics from a ray-triangle intersection
-   (Moller and Trumbore 1997).
+   (Moller and Trumbore 1997, 'Fast, minimum storage ray-triangle intersection').
 
-The number of items varies with the view, so its capacity is bucketed (four
-sizes per octave) and a caller may pass the previous capacity back in:
-the shapes, and so the compiled kernels, stay the same from frame to frame.
+The numbers of tiles and items vary with the view, so their capacities are
+bucketed (four sizes per octave) and a caller may pass the previous
+capacities back in: the shapes, and so the compiled kernels, stay the same
+from frame to frame.
 """
 
 from __future__ import annotations
@@ -46,7 +53,8 @@ from .scene import Camera, Mesh, Plane, Sphere
 
 #: tile side in pixels
 TILE = 8
-#: triangles per work item of the tile kernel (measured: see benchmarks/render_speed.py)
+#: triangles per work item of the tile kernel (measured on the 80k-triangle torus: 8 and 16 alike,
+#: 32 1.8x slower: padding of half-empty items outweighs the fewer items to merge)
 ITEM = 16
 #: nearest depth a mesh vertex may have (triangles crossing it are culled, not clipped)
 NEAR = 1e-4
@@ -69,12 +77,40 @@ def bucket(n: int, floor: int = 64) -> int:
     return -(-n // step) * step
 
 
-def _rays(cam, h, w, dtype):
-    """Unit primary-ray directions through the pixel centres, three [h, w] planes."""
-    j = jax.lax.broadcasted_iota(dtype, (h, w), 0)
-    i = jax.lax.broadcasted_iota(dtype, (h, w), 1)
-    sx = (i + 0.5) * (2.0 / w) - 1.0
-    sy = 1.0 - (j + 0.5) * (2.0 / h)
+def tile_grid(size) -> tuple[int, int, int]:
+    """(tiles across, tiles down, tiles in all) for an image of size (width, height)."""
+    w, h = size
+    ntx, nty = -(-w // TILE), -(-h // TILE)
+    return ntx, nty, ntx * nty
+
+
+def pad_tiles(tiles: np.ndarray, size, capacity: int = 0, exact: bool = False) -> np.ndarray:
+    """Sorted tile ids padded to a bucketed capacity (at least ``capacity``) with the dummy tile
+    ``n_tiles`` (below the image); ``exact`` (for the benchmark) does not pad.
+    """
+    n_tiles = tile_grid(size)[2]
+    cap = max(len(tiles), 1) if exact else bucket(max(len(tiles), capacity), floor=16)
+    out = np.full(cap, n_tiles, np.int32)
+    out[: len(tiles)] = tiles
+    return out
+
+
+def _pixels(tiles, size, dtype):
+    """Pixel centres (x, y) of each tile's 64 pixels, [tiles, 64], and whether they lie in the image."""
+    w, h = size
+    ntx = tile_grid(size)[0]
+    lane = jnp.arange(TILE * TILE, dtype=jnp.int32)
+    xi = (tiles % ntx)[:, None] * TILE + lane[None, :] % TILE
+    yi = (tiles // ntx)[:, None] * TILE + lane[None, :] // TILE
+    inside = (xi < w) & (yi < h)
+    return xi.astype(dtype) + 0.5, yi.astype(dtype) + 0.5, inside
+
+
+def _rays(cam, x, y, size):
+    """Unit primary-ray directions through pixel centres (x, y), three planes."""
+    w, h = size
+    sx = x * (2.0 / w) - 1.0
+    sy = 1.0 - y * (2.0 / h)
     d = [cam[1, k] + sx * cam[2, k] + sy * cam[3, k] for k in range(3)]
     inv = jax.lax.rsqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     return d[0] * inv, d[1] * inv, d[2] * inv
@@ -130,10 +166,9 @@ def _finish(out, mask, t, n, p, tb, uv, needs_tangents):
 # --- analytic shapes -----------------------------------------------------------
 @functools.partial(jax.jit, static_argnames=("kind", "size", "tangents", "uv"))
 @counted("cast")
-def _cast(cam, m, minv, extent, *, kind, size, tangents, uv):
-    w, h = size
-    dtype = cam.dtype
-    d = _rays(cam, h, w, dtype)
+def _cast(cam, m, minv, extent, tiles, *, kind, size, tangents, uv):
+    x_pix, y_pix, in_image = _pixels(tiles, size, cam.dtype)
+    d = _rays(cam, x_pix, y_pix, size)
     eye = cam[0]
     # the ray in object space: o' = M^-1 (eye - position), d' = M^-1 d (not unit: t stays the world distance)
     rel = [eye[k] - m[k, 3] for k in range(3)]
@@ -152,7 +187,7 @@ def _cast(cam, m, minv, extent, *, kind, size, tangents, uv):
         sq = jnp.sqrt(jnp.where(hit, disc, 0.0))
         t_near = (-b - sq) / a
         t = jnp.where(t_near > 0, t_near, (-b + sq) / a)
-        hit = hit & (t > 0)
+        hit = hit & (t > 0) & in_image
         x = [o[k] + t * do[k] for k in range(3)]  # object-space hit; the object normal is x / r
         n = _unit(*(minv[0, k] * x[0] + minv[1, k] * x[1] + minv[2, k] * x[2] for k in range(3)))
         tb = None
@@ -172,7 +207,7 @@ def _cast(cam, m, minv, extent, *, kind, size, tangents, uv):
         ok = do[1] != 0
         t = -o[1] / jnp.where(ok, do[1], 1.0)
         xo, zo = o[0] + t * do[0], o[2] + t * do[2]
-        hit = ok & (t > 0) & (jnp.abs(xo) <= half) & (jnp.abs(zo) <= half)
+        hit = ok & (t > 0) & (jnp.abs(xo) <= half) & (jnp.abs(zo) <= half) & in_image
         n0 = _unit(minv[1, 0], minv[1, 1], minv[1, 2])
         facing = _dot(n0, d) > 0  # shade the side the camera sees
         n = tuple(jnp.where(facing, -c, c) for c in n0)
@@ -184,35 +219,91 @@ def _cast(cam, m, minv, extent, *, kind, size, tangents, uv):
     return _finish(out, hit, t, n, p, tb, coords, tangents)
 
 
-def cast(shape: Sphere | Plane, camera: Camera, m: np.ndarray, size, *, tangents: bool, uv: bool, dtype=np.float32):
-    """Ray cast one analytic shape placed by the 3x4 matrix ``m``."""
+def _inverse(m: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(np.vstack([m, [0.0, 0.0, 0.0, 1.0]]))[:3, :3]
+
+
+def analytic_tiles(shape: Sphere | Plane, camera: Camera, m: np.ndarray, size) -> np.ndarray:
+    """Tiles a sphere or plane may cover (conservative), sorted.
+
+    Sphere: a tile is kept where the cone about its centre ray that holds its
+    corners meets the bounding sphere.  Plane: the screen box of the square's
+    corners (every tile where a corner is behind the camera).
+    """
+    w, h = size
+    ntx, nty, n_tiles = tile_grid(size)
+    cam = camera_array(camera, size, np.float64)
+    eye = cam[0]
+    if isinstance(shape, Sphere):
+        centre = m[:, 3]
+        radius = shape.radius * np.linalg.norm(m[:, :3], ord=2)  # the largest stretch of the transform
+        to_c = centre - eye
+        dist = np.linalg.norm(to_c)
+        if dist <= radius * (1.0 + 1e-9):
+            return np.arange(n_tiles, dtype=np.int32)
+        tx, ty = np.meshgrid(np.arange(ntx), np.arange(nty))
+        x0, y0 = tx.ravel() * TILE, ty.ravel() * TILE
+        xs = np.stack([x0, x0 + TILE, x0, x0 + TILE, x0 + TILE / 2]).astype(np.float64)
+        ys = np.stack([y0, y0, y0 + TILE, y0 + TILE, y0 + TILE / 2]).astype(np.float64)
+        d = (cam[1][None, None] + ((xs * (2.0 / w) - 1.0)[..., None] * cam[2])
+             + ((1.0 - ys * (2.0 / h))[..., None] * cam[3]))
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        cos_half = np.min(np.sum(d[:4] * d[4][None], axis=-1), axis=0)  # cone half-angle about the centre ray
+        half = np.arccos(np.clip(cos_half, -1.0, 1.0))
+        ang = np.arccos(np.clip(d[4] @ (to_c / dist), -1.0, 1.0))
+        keep = ang <= half + np.arcsin(radius / dist) + 1e-6
+        return np.flatnonzero(keep).astype(np.int32)
+    hs = 0.5 * shape.size
+    corners = np.array([[a, 0.0, b, 1.0] for a in (-hs, hs) for b in (-hs, hs)]) @ np.vstack([m, [0, 0, 0, 1]]).T
+    rel = corners[:, :3] - eye
+    cz = rel @ cam[1]
+    if np.any(cz <= 1e-6):
+        return np.arange(n_tiles, dtype=np.int32)
+    X = (rel @ cam[2] / (cz * (cam[2] @ cam[2])) + 1.0) * 0.5 * w
+    Y = (1.0 - rel @ cam[3] / (cz * (cam[3] @ cam[3]))) * 0.5 * h
+    tx0, tx1 = (int(np.clip(np.floor(v / TILE), 0, ntx - 1)) for v in (X.min() - 1, X.max() + 1))
+    ty0, ty1 = (int(np.clip(np.floor(v / TILE), 0, nty - 1)) for v in (Y.min() - 1, Y.max() + 1))
+    if X.max() < -1 or X.min() > w + 1 or Y.max() < -1 or Y.min() > h + 1:
+        return np.zeros(0, np.int32)
+    ty, tx = np.mgrid[ty0:ty1 + 1, tx0:tx1 + 1]
+    return (ty * ntx + tx).ravel().astype(np.int32)
+
+
+def cast(shape: Sphere | Plane, camera: Camera, m: np.ndarray, size, tiles: np.ndarray, *, tangents: bool,
+         uv: bool, dtype=np.float32):
+    """Ray cast one analytic shape placed by the 3x4 matrix ``m``, over the given (padded) tiles."""
     kind = "sphere" if isinstance(shape, Sphere) else "plane"
     extent = shape.radius if kind == "sphere" else shape.size
-    m4 = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
-    minv = np.linalg.inv(m4)[:3, :3]
-    return _cast(jnp.asarray(camera_array(camera, size, dtype)), jnp.asarray(m, dtype), jnp.asarray(minv, dtype),
-                 jnp.asarray(extent, dtype), kind=kind, size=tuple(size), tangents=tangents, uv=uv)
+    return _cast(jnp.asarray(camera_array(camera, size, dtype)), jnp.asarray(m, dtype),
+                 jnp.asarray(_inverse(m), dtype), jnp.asarray(extent, dtype), jnp.asarray(tiles),
+                 kind=kind, size=tuple(size), tangents=tangents, uv=uv)
 
 
 # --- meshes ----------------------------------------------------------------------
 class MeshArrays:
-    """A mesh's arrays on the device, SoA, with one dummy vertex and face appended (index V, F).
+    """A mesh's arrays on the device, SoA, padded to bucketed sizes.
 
-    Padding entries are where empty table slots and uncovered pixels point, so
-    every gather is in bounds.
+    Vertices and faces are padded to one of four sizes per octave, so that
+    meshes of similar size share compiled kernels; padding faces are
+    degenerate (culled).  The last face column is the dummy triangle that
+    empty table slots and uncovered pixels point at, so every gather is in bounds.
     """
 
     def __init__(self, mesh: Mesh, dtype, tangents: bool, uv: bool):
         v, f = mesh.vertices, mesh.faces
+        nv = bucket(len(v) + 1)
+        nf = bucket(len(f))
 
         def soa(a, fill=0.0):
-            a = np.concatenate([a, np.full((1, a.shape[1]), fill, a.dtype)], axis=0)
+            a = np.concatenate([a, np.full((nv - len(a), a.shape[1]), fill, a.dtype)], axis=0)
             return jnp.asarray(np.ascontiguousarray(a.T), dtype)
 
-        self.n_faces = len(f)
+        self.n_faces = nf
         self.v = soa(v)
         self.n = soa(mesh.normals)
-        self.f = jnp.asarray(np.ascontiguousarray(np.concatenate([f, [[len(v)] * 3]]).T), jnp.int32)
+        faces = np.full((nf + 1, 3), len(v), np.int32)
+        faces[: len(f)] = f
+        self.f = jnp.asarray(np.ascontiguousarray(faces.T))
         self.t = soa(mesh.vertex_tangents) if tangents else None
         self.uv = soa(mesh.uvs) if uv else None
 
@@ -225,10 +316,14 @@ def mesh_arrays(mesh: Mesh, dtype, tangents: bool, uv: bool) -> MeshArrays:
     return cache[key]
 
 
-@functools.partial(jax.jit, static_argnames=("size",))
+@functools.partial(jax.jit, static_argnames=("size", "cull"))
 @counted("mesh_setup")
-def _setup(v, f, cam, m, *, size):
-    """Per-vertex world and screen positions; per-triangle edge planes, cull flags, tile boxes."""
+def _setup(v, f, cam, m, *, size, cull=True):
+    """Per-vertex world and screen positions; per-triangle edge planes, cull flags, tile boxes.
+
+    ``cull=False`` (for the benchmark) keeps triangles that face away, lie outside the view or
+    between pixel centres: they are binned to the tiles nearest their box and tested.
+    """
     w, h = size
     eye = cam[0]
     pw = [m[k, 0] * v[0] + m[k, 1] * v[1] + m[k, 2] * v[2] + m[k, 3] for k in range(3)]
@@ -266,9 +361,14 @@ def _setup(v, f, cam, m, *, size):
     x1 = jnp.floor(jnp.maximum(jnp.maximum(X0, X1), X2) - 0.5)
     y0 = jnp.ceil(jnp.minimum(jnp.minimum(Y0, Y1), Y2) - 0.5)
     y1 = jnp.floor(jnp.maximum(jnp.maximum(Y0, Y1), Y2) - 0.5)
-    x0, y0 = jnp.maximum(x0, 0.0), jnp.maximum(y0, 0.0)
-    x1, y1 = jnp.minimum(x1, w - 1.0), jnp.minimum(y1, h - 1.0)
-    visible = front & near & ok_area & (x0 <= x1) & (y0 <= y1)
+    if cull:
+        x0, y0 = jnp.maximum(x0, 0.0), jnp.maximum(y0, 0.0)
+        x1, y1 = jnp.minimum(x1, w - 1.0), jnp.minimum(y1, h - 1.0)
+        visible = front & near & ok_area & (x0 <= x1) & (y0 <= y1)
+    else:
+        x0, x1 = jnp.clip(jnp.minimum(x0, x1), 0.0, w - 1.0), jnp.clip(jnp.maximum(x0, x1), 0.0, w - 1.0)
+        y0, y1 = jnp.clip(jnp.minimum(y0, y1), 0.0, h - 1.0), jnp.clip(jnp.maximum(y0, y1), 0.0, h - 1.0)
+        visible = near & ok_area
     box = jnp.stack([x0, x1, y0, y1]).astype(jnp.int32) // TILE
 
     def pad(a, fill):
@@ -280,15 +380,17 @@ def _setup(v, f, cam, m, *, size):
     return visible, box, coef, jnp.stack(pw)
 
 
-def bin_triangles(visible: np.ndarray, box: np.ndarray, n_faces: int, size, capacity: int = 0):
-    """Tile lists as fixed-shape work items: (table [items, ITEM] of triangles, tile of each item).
+def bin_triangles(visible: np.ndarray, box: np.ndarray, n_faces: int, size, capacity: int = 0, *,
+                  exact: bool = False):
+    """Tile lists as fixed-shape work items.
 
-    Returns (table, item_tile, needed): empty slots point at the dummy triangle
-    ``n_faces``, padding items at the dummy tile ``n_tiles``.
+    Returns (table [items, ITEM] of triangles, tile id of each item, items needed,
+    tiles with triangles): empty slots point at the dummy triangle ``n_faces``,
+    padding items at the dummy tile ``n_tiles``.  The item count is bucketed
+    and at least ``capacity``; ``exact`` (for the benchmark) sizes the table to
+    the items needed, so that shapes follow the view.
     """
-    w, h = size
-    ntx, nty = -(-w // TILE), -(-h // TILE)
-    n_tiles = ntx * nty
+    ntx, nty, n_tiles = tile_grid(size)
     tri = np.flatnonzero(visible)
     tx0, tx1, ty0, ty1 = (box[k][tri] for k in range(4))
     nx = tx1 - tx0 + 1
@@ -309,7 +411,7 @@ def bin_triangles(visible: np.ndarray, box: np.ndarray, n_faces: int, size, capa
     per_tile = np.bincount(tile, minlength=n_tiles)
     items = -(-per_tile // ITEM)
     needed = int(items.sum())
-    cap = bucket(max(needed, capacity))
+    cap = max(needed, 1) if exact else bucket(max(needed, capacity))
     item_start = np.cumsum(items) - items
     tile_start = np.cumsum(per_tile) - per_tile
     rank = np.arange(len(tile)) - tile_start[tile]
@@ -317,22 +419,22 @@ def bin_triangles(visible: np.ndarray, box: np.ndarray, n_faces: int, size, capa
     table[item_start[tile] + rank // ITEM, rank % ITEM] = pair_tri
     item_tile = np.full(cap, n_tiles, np.int32)
     item_tile[:needed] = np.repeat(np.arange(n_tiles, dtype=np.int32), items)
-    return table, item_tile, needed
+    return table, item_tile, needed, np.flatnonzero(per_tile).astype(np.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("size", "tangents", "uv"))
 @counted("mesh_raster")
-def _raster(table, item_tile, coef, pw, f, nrm, tan, uvs, cam, m, minv, *, size, tangents, uv):
-    w, h = size
+def _raster(table, item_seg, coef, pw, f, nrm, tan, uvs, cam, m, minv, tiles, *, size, tangents, uv):
+    """Depth test and resolve over ``tiles``; ``item_seg`` is each item's row in ``tiles``."""
     dtype = cam.dtype
-    ntx, nty = -(-w // TILE), -(-h // TILE)
-    n_tiles = ntx * nty
     n_faces = f.shape[1] - 1
+    ntx = tile_grid(size)[0]
+    n_rows = tiles.shape[0]
     # --- depth test: items x ITEM triangles x 64 pixels ---
-    ty_, tx_ = item_tile // ntx, item_tile % ntx
+    item_tile = tiles.at[item_seg].get(mode="fill", fill_value=tile_grid(size)[2])
     lane = jnp.arange(TILE * TILE)
-    px = (tx_[:, None] * TILE + lane[None, :] % TILE).astype(jnp.float32)[:, None, :] + 0.5
-    py = (ty_[:, None] * TILE + lane[None, :] // TILE).astype(jnp.float32)[:, None, :] + 0.5
+    px = ((item_tile % ntx)[:, None] * TILE + lane[None, :] % TILE).astype(jnp.float32)[:, None, :] + 0.5
+    py = ((item_tile // ntx)[:, None] * TILE + lane[None, :] // TILE).astype(jnp.float32)[:, None, :] + 0.5
     c = coef.astype(jnp.float32)[:, table][..., None]  # [9, items, ITEM, 1]
     dx, dy = px - c[0], py - c[1]
     l0 = 1.0 + c[2] * dx + c[3] * dy
@@ -341,13 +443,13 @@ def _raster(table, item_tile, coef, pw, f, nrm, tan, uvs, cam, m, minv, *, size,
     z = c[6] + c[7] * dx + c[8] * dy  # 1/depth: larger is nearer
     bits = jax.lax.bitcast_convert_type(jnp.maximum(z, 0.0), jnp.int32).astype(jnp.int64)
     key = jnp.where(inside, (bits << 32) | table[..., None].astype(jnp.int64), 0)
-    key = jax.ops.segment_max(jnp.max(key, axis=1), item_tile, num_segments=n_tiles + 1,
-                              indices_are_sorted=True)[:n_tiles]
-    key = key.reshape(nty, ntx, TILE, TILE).transpose(0, 2, 1, 3).reshape(nty * TILE, ntx * TILE)[:h, :w]
-    covered = key > 0
+    key = jax.ops.segment_max(jnp.max(key, axis=1), item_seg, num_segments=n_rows + 1,
+                              indices_are_sorted=True)[:n_rows]
+    x_pix, y_pix, in_image = _pixels(tiles, size, dtype)
+    covered = (key > 0) & in_image
     tri = jnp.where(covered, (key & 0xFFFFFFFF).astype(jnp.int32), n_faces)
     # --- resolve: the winning triangle's attributes at each pixel ---
-    d = _rays(cam, h, w, dtype)
+    d = _rays(cam, x_pix, y_pix, size)
     eye = cam[0]
     vi = [f[k][tri] for k in range(3)]
     P = [[pw[k][vi[j]] for k in range(3)] for j in range(3)]
@@ -381,15 +483,44 @@ def _raster(table, item_tile, coef, pw, f, nrm, tan, uvs, cam, m, minv, *, size,
     return _finish({}, covered, t, n, p, tb, coords, tangents)
 
 
+class MeshBins:
+    """A mesh's triangle setup and tile bins for one view: the first half of :func:`rasterize`."""
+
+    def __init__(self, mesh: Mesh, camera: Camera, m: np.ndarray, size, *, tangents: bool, uv: bool,
+                 dtype=np.float32, capacity: int = 0, cull: bool = True, exact: bool = False):
+        self.arrays = mesh_arrays(mesh, dtype, tangents, uv)
+        self.cam = jnp.asarray(camera_array(camera, size, dtype))
+        self.m = jnp.asarray(m, dtype)
+        self.minv = jnp.asarray(_inverse(m), dtype)
+        self.size, self.tangents, self.uv = tuple(size), tangents, uv
+        a = self.arrays
+        visible, box, self.coef, self.pw = _setup(a.v, a.f, self.cam, self.m, size=self.size, cull=cull)
+        self.table, self.item_tile, _, self.tiles = bin_triangles(np.asarray(visible), np.asarray(box), a.n_faces,
+                                                                   size, capacity, exact=exact)
+
+    @property
+    def capacity(self) -> int:
+        return len(self.table)
+
+    def raster(self, tiles: np.ndarray):
+        """Planes over ``tiles`` (sorted, padded; a superset of ``self.tiles``)."""
+        n_tiles = tile_grid(self.size)[2]
+        seg = np.searchsorted(tiles, self.item_tile).astype(np.int32)
+        seg[self.item_tile == n_tiles] = len(tiles)  # padding items: the dropped segment
+        a = self.arrays
+        return _raster(jnp.asarray(self.table), jnp.asarray(seg), self.coef, self.pw, a.f, a.n, a.t, a.uv,
+                       self.cam, self.m, self.minv, jnp.asarray(tiles), size=self.size, tangents=self.tangents,
+                       uv=self.uv)
+
+
 def rasterize(mesh: Mesh, camera: Camera, m: np.ndarray, size, *, tangents: bool, uv: bool,
-              dtype=np.float32, capacity: int = 0):
-    """Rasterize a mesh placed by the 3x4 matrix ``m``; returns (planes, items capacity used)."""
-    arrays = mesh_arrays(mesh, dtype, tangents, uv)
-    cam = jnp.asarray(camera_array(camera, size, dtype))
-    mj = jnp.asarray(m, dtype)
-    minv = jnp.asarray(np.linalg.inv(np.vstack([m, [0.0, 0.0, 0.0, 1.0]]))[:3, :3], dtype)
-    visible, box, coef, pw = _setup(arrays.v, arrays.f, cam, mj, size=tuple(size))
-    table, item_tile, _ = bin_triangles(np.asarray(visible), np.asarray(box), arrays.n_faces, size, capacity)
-    planes = _raster(jnp.asarray(table), jnp.asarray(item_tile), coef, pw, arrays.f, arrays.n, arrays.t,
-                     arrays.uv, cam, mj, minv, size=tuple(size), tangents=tangents, uv=uv)
-    return planes, len(table)
+              dtype=np.float32, capacity: int = 0, tile_capacity: int = 0, cull: bool = True,
+              exact: bool = False):
+    """Rasterize a mesh placed by the 3x4 matrix ``m`` over its own tiles: (planes, tiles, items capacity).
+
+    ``cull`` and ``exact`` switch skips off, for the benchmark (see :func:`bin_triangles`).
+    """
+    bins = MeshBins(mesh, camera, m, size, tangents=tangents, uv=uv, dtype=dtype, capacity=capacity,
+                    cull=cull, exact=exact)
+    tiles = pad_tiles(bins.tiles, size, tile_capacity, exact)
+    return bins.raster(tiles), tiles, bins.capacity

@@ -15,7 +15,7 @@ from ..models import Model, get_model
 from ._compile import compile_count
 from .gbuffer import GBuffer, Needs, _as_needs, check_size, geometry_pass
 from .image import label_strip, side_by_side, tonemap, write_exr, write_png
-from .scene import Camera, Light, Scene, as_scene
+from .scene import Camera, Light, as_scene
 from .shade import CHANNELS, Frame, lighting_pass, prepare_params
 
 
@@ -45,6 +45,8 @@ class Renderer:
         self._gbuffer: GBuffer | None = None
         self._key = None
         self._capacities: dict[int, int] = {}
+        self._tile_capacity = 0
+        self._shapes: tuple = ()
         self.geometry_passes = 0
         self.lighting_passes = 0
         self.timings: dict[str, float] = {}
@@ -53,6 +55,16 @@ class Renderer:
     @property
     def compiles(self) -> int:
         return compile_count() - self._traces0
+
+    @property
+    def capacities(self) -> tuple[int, ...]:
+        """Work-item capacity per object, the largest seen (kernels are compiled for these shapes)."""
+        return tuple(self._capacities.get(k, 0) for k in range(len(self.scene.objects)))
+
+    @property
+    def tile_capacity(self) -> int:
+        """Tiles the G-buffer has room for, the largest seen."""
+        return self._tile_capacity
 
     @property
     def gbuffer(self) -> GBuffer | None:
@@ -74,14 +86,19 @@ class Renderer:
             return gb
         if gb is not None and self._key == key:
             want = want | gb.needs  # same view, a model reading more: keep what the others read
-        if self._key is None or self._key[0] != self.scene:
-            self._capacities = {}
-        caps = tuple(self._capacities.get(k, 0) for k in range(len(self.scene.objects)))
+        shapes = tuple(o.shape for o in self.scene.objects)  # transforms may move; the shapes stay
+        if self._key is None or self._shapes != shapes or self._key[2] != self.size:
+            self._capacities, self._tile_capacity = {}, 0
+        self._shapes = shapes
+        caps = self.capacities
         t0 = time.perf_counter()
-        gb = geometry_pass(self.scene, self.camera, self.size, want, dtype=self.dtype, capacities=caps)
+        gb = geometry_pass(self.scene, self.camera, self.size, want, dtype=self.dtype, capacities=caps,
+                           tile_capacity=self._tile_capacity)
+        gb.planes["mask"].block_until_ready()
         self.timings["geometry"] = time.perf_counter() - t0
-        # never shrink a capacity: the next view reuses the compiled kernel
+        # never shrink a capacity: the next view reuses the compiled kernels
         self._capacities = {k: max(c, self._capacities.get(k, 0)) for k, c in enumerate(gb.capacities)}
+        self._tile_capacity = max(self._tile_capacity, len(gb.tiles))
         self._gbuffer, self._key = gb, key
         self.geometry_passes += 1
         return gb
@@ -161,8 +178,14 @@ def _entry(d: Mapping, src: str, default_channels) -> FitEntry:
     return FitEntry(model, dict(params), channels, str(d.get("label") or model.name))
 
 
-def load_fit(fit: str | os.PathLike | Mapping) -> list[FitEntry]:
-    """The fits in a fit file (or an already parsed dict): one entry, or several under ``fits``."""
+def load_fit(fit: str | os.PathLike | Mapping, *, every: bool = False) -> list[FitEntry]:
+    """The fitted material(s) in a fit file, or in an already parsed dict.
+
+    ``brdffit fit`` writes one fit at the top level; fitting several models
+    also lists them all under ``fits``, the top level being the best.  With
+    ``every=False`` the result is the top-level fit alone; with ``every=True``
+    every fit under ``fits`` (or the top-level one where there is no list).
+    """
     if isinstance(fit, Mapping):
         src, data = "fit", fit
     else:
@@ -178,24 +201,33 @@ def load_fit(fit: str | os.PathLike | Mapping) -> list[FitEntry]:
             raise BrdfError(f"{src}:{e.lineno}: not valid JSON ({e.msg})") from None
         except UnicodeDecodeError:
             raise BrdfError(f"{src}: not a text file (fit files are JSON)") from None
-    if isinstance(data, Mapping) and "fits" in data:
-        fits = data["fits"]
-        if not isinstance(fits, list) or not fits:
-            raise BrdfError(f"{src}: 'fits' must be a non-empty list")
+    if not isinstance(data, Mapping):
+        raise BrdfError(f"{src}: a fit file holds a JSON object")
+    fits = data.get("fits")
+    if fits is not None and (not isinstance(fits, list) or not fits):
+        raise BrdfError(f"{src}: 'fits' must be a non-empty list")
+    if every and fits:
         return [_entry(d, f"{src}: fits[{k}]", data.get("channels")) for k, d in enumerate(fits)]
+    if "model" not in data and fits:
+        if len(fits) == 1:
+            return [_entry(fits[0], f"{src}: fits[0]", data.get("channels"))]
+        raise BrdfError(f"{src}: holds {len(fits)} fits and no top-level one: compare them (--compare)")
     return [_entry(data, src, None)]
 
 
 def render_fit(fit: str | os.PathLike | Mapping | FitEntry, scene: Any = "sphere", camera: Camera | None = None,
                size=(512, 512), lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0),
                *, index: int | None = None, renderer: Renderer | None = None) -> Frame:
-    """Render a fitted material from a fit file or dict (``index`` picks one of several fits)."""
-    entries = [fit] if isinstance(fit, FitEntry) else load_fit(fit)
-    if index is None and len(entries) > 1:
-        raise BrdfError(f"the fit holds {len(entries)} fits: pick one with index=, or compare them")
-    e = entries[index or 0] if index is None or -len(entries) <= index < len(entries) else None
-    if e is None:
-        raise BrdfError(f"fit index {index} out of range (the fit holds {len(entries)})")
+    """Render a fitted material from a fit file or dict: the top-level fit, or ``fits[index]``."""
+    if isinstance(fit, FitEntry):
+        e = fit
+    elif index is None:
+        e = load_fit(fit)[0]
+    else:
+        entries = load_fit(fit, every=True)
+        if not -len(entries) <= index < len(entries):
+            raise BrdfError(f"fit index {index} out of range (the fit holds {len(entries)})")
+        e = entries[index]
     r = renderer or Renderer(scene, camera, size)
     return r.render(e.model, e.params, lights, ambient, background)
 
@@ -227,17 +259,17 @@ class Comparison:
 
 def compare(entries: Sequence, scene: Any = "sphere", camera: Camera | None = None, size=(512, 512),
             lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0)) -> Comparison:
-    """Render each entry (a fit file or dict, a :class:`FitEntry`, a model name, or (model, params))
-    under the same light; one geometry pass serves them all.
+    """Render each entry (a fit file or dict: all its fits; a :class:`FitEntry`; a model name; or
+    (model, params)) under the same light; one geometry pass serves them all.
     """
     items: list[FitEntry] = []
     for e in entries:
         if isinstance(e, FitEntry):
             items.append(e)
         elif isinstance(e, (str, os.PathLike)) and os.fspath(e).lower().endswith(".json"):
-            items.extend(load_fit(e))
+            items.extend(load_fit(e, every=True))
         elif isinstance(e, Mapping):
-            items.extend(load_fit(e))
+            items.extend(load_fit(e, every=True))
         elif isinstance(e, (str, Model)):
             m = get_model(e)
             items.append(FitEntry(m, {}, label=m.name))

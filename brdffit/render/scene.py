@@ -17,8 +17,10 @@ intensity ``I`` (radiant intensity, W/sr) gives ``I * colour / r^2``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
+import re
 from typing import Sequence, Union
 
 import numpy as np
@@ -129,7 +131,7 @@ class Texture:
     the image file, as OBJ texture coordinates expect).
     """
 
-    data: np.ndarray
+    data: np.ndarray = dataclasses.field(repr=False)
     name: str = ""
 
     def __post_init__(self):
@@ -201,11 +203,11 @@ class Mesh:
     longitude frame about +y, as on the sphere.
     """
 
-    vertices: np.ndarray
-    faces: np.ndarray
-    normals: np.ndarray | None = None
-    uvs: np.ndarray | None = None
-    tangents: np.ndarray | None = None
+    vertices: np.ndarray = dataclasses.field(repr=False)
+    faces: np.ndarray = dataclasses.field(repr=False)
+    normals: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    uvs: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    tangents: np.ndarray | None = dataclasses.field(default=None, repr=False)
     name: str = "mesh"
 
     def __post_init__(self):
@@ -417,8 +419,16 @@ def load_obj(path: str | os.PathLike) -> Mesh:
     return parse_obj(text, os.path.basename(path))
 
 
-def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
-    """Parse OBJ text; errors are one line naming ``name:LINE``."""
+_PLURAL = {"vertex": "vertices", "texture": "texture coordinates", "normal": "normals"}
+
+
+def _range_error(name, lineno, kind, i, count):
+    have = f"no {_PLURAL[kind]}" if not count else f"1 {kind}" if count == 1 else f"{count} {_PLURAL[kind]}"
+    return BrdfError(f"{name}:{lineno}: {kind} index {i} out of range ({have} defined before this line)")
+
+
+def _obj_slow(text: str, name: str):
+    """Line by line: finds and names the first error.  Returns (v, vt, vn, corners, triangles)."""
     pos: list[list[float]] = []
     tex: list[list[float]] = []
     nor: list[list[float]] = []
@@ -446,9 +456,7 @@ def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
             fail(lineno, f"bad {kind} index '{tok}'")
         j = i - 1 if i > 0 else count + i  # negative: relative to the elements read so far
         if i == 0 or not 0 <= j < count:
-            plural = {"vertex": "vertices", "texture": "texture coordinates", "normal": "normals"}[kind]
-            have = f"no {plural}" if not count else f"1 {kind}" if count == 1 else f"{count} {plural}"
-            fail(lineno, f"{kind} index {i} out of range ({have} defined before this line)")
+            raise _range_error(name, lineno, kind, i, count)
         return j
 
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -476,28 +484,112 @@ def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
                 corners.append((v, t, n))
             for k in range(1, len(rest) - 1):
                 fan.append((first, first + k, first + k + 1))
-    if not fan:
-        raise BrdfError(f"{name}: no faces" + ("" if pos else " and no vertices"))
-    c = np.asarray(corners, np.int64)
-    tris = np.asarray(fan, np.int64)
-    has_uv = bool(len(tex)) and bool(np.all(c[:, 1] >= 0))
-    has_n = bool(len(nor)) and bool(np.all(c[:, 2] >= 0))
+    return (np.asarray(pos, np.float64).reshape(-1, 3), np.asarray(tex, np.float64).reshape(-1, 2),
+            np.asarray(nor, np.float64).reshape(-1, 3), np.asarray(corners, np.int64).reshape(-1, 3),
+            np.asarray(fan, np.int64).reshape(-1, 3))
+
+
+class _Irregular(Exception):
+    """The fast OBJ path met something it leaves to the line-by-line parser."""
+
+
+_OBJ_LINE = {kw: re.compile(rf"(?m)^[ \t]*{kw}[ \t]+([^\n#]*)") for kw in ("v", "vt", "vn", "f")}
+_OBJ_FIRST_FACE = re.compile(r"(?m)^[ \t]*f[ \t]")
+_OBJ_ANY_VERTEX = re.compile(r"(?m)^[ \t]*v[tn]?[ \t]")
+
+
+def _obj_fast(text: str, name: str):
+    """Vectorized parse of the usual file: all v/vt/vn before the faces, every corner written alike.
+
+    Anything else raises ``_Irregular``, and the line-by-line parser takes over.
+    """
+    first_face = _OBJ_FIRST_FACE.search(text)
+    if first_face is None or _OBJ_ANY_VERTEX.search(text, first_face.start()):
+        raise _Irregular  # no faces, or vertices after the first face: indices depend on the line
+
+    def floats(kind, need):
+        items = _OBJ_LINE[kind].findall(text)
+        if not items:
+            return np.zeros((0, need))
+        toks = [r.split() for r in items]
+        lens = set(map(len, toks))
+        if min(lens) < need:
+            raise _Irregular
+        try:
+            if lens == {need}:
+                out = np.array(" ".join(items).split(), np.float64).reshape(-1, need)
+            else:  # extra numbers (w, vertex colours): the first ones count
+                out = np.array([t[:need] for t in toks], np.float64)
+        except ValueError:
+            raise _Irregular from None
+        if not np.all(np.isfinite(out)):
+            raise _Irregular
+        return out
+
+    pos, tex, nor = floats("v", 3), floats("vt", 2), floats("vn", 3)
+    faces = _OBJ_LINE["f"].findall(text)
+    nper = np.fromiter(map(len, map(str.split, faces)), np.int64, len(faces))
+    if nper.min() < 3:
+        raise _Irregular
+    corners = " ".join(faces).split()
+    first = corners[0]
+    slashes, double = first.count("/"), "//" in first
+    cols = {(0, False): ("v",), (1, False): ("v", "vt"), (2, False): ("v", "vt", "vn"),
+            (2, True): ("v", "vn")}.get((slashes, double))
+    if cols is None or set(map(str.count, corners, itertools.repeat("/"))) != {slashes} or \
+            (double and not all(map(str.__contains__, corners, itertools.repeat("//")))):
+        raise _Irregular
+    try:
+        raw = np.array(" ".join(corners).replace("/", " ").split(), np.int64).reshape(len(corners), len(cols))
+    except ValueError:
+        raise _Irregular from None
+    c = np.full((len(corners), 3), -1, np.int64)
+    for k, (kw, count) in enumerate((("v", len(pos)), ("vt", len(tex)), ("vn", len(nor)))):
+        if kw in cols:
+            r = raw[:, cols.index(kw)]
+            j = np.where(r > 0, r - 1, count + r)
+            if np.any((r == 0) | (j < 0) | (j >= count)):
+                raise _Irregular  # the line-by-line parser names the line
+            c[:, k] = j
+    ntri = nper - 2
+    offset = np.cumsum(nper) - nper
+    face = np.repeat(np.arange(len(nper)), ntri)
+    k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
+    o = offset[face]
+    return pos, tex, nor, c, np.stack([o, o + k, o + k + 1], axis=1)
+
+
+def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
+    """Parse OBJ text; errors are one line naming ``name:LINE``.
+
+    A vectorized path reads the usual files (measured: about 10x faster than
+    line by line for 80k triangles); anything unusual, errors included, goes
+    line by line, which names the first bad line.
+    """
+    try:
+        pv, tv, nv, c, tris = _obj_fast(text, name)
+    except _Irregular:
+        pv, tv, nv, c, tris = _obj_slow(text, name)
+    if not len(tris):
+        raise BrdfError(f"{name}: no faces" + ("" if len(pv) else " and no vertices"))
+    has_uv = bool(len(tv)) and bool(np.all(c[:, 1] >= 0))
+    has_n = bool(len(nv)) and bool(np.all(c[:, 2] >= 0))
     key = c[:, 0].copy()
     if has_uv:
-        key = key * (len(tex) + 1) + c[:, 1]
+        key = key * (len(tv) + 1) + c[:, 1]
     if has_n:
-        key = key * (len(nor) + 1) + c[:, 2]
+        key = key * (len(nv) + 1) + c[:, 2]
     _, first_corner, inverse = np.unique(key, return_index=True, return_inverse=True)
-    pv = np.asarray(pos, np.float64)
     vertices = pv[c[first_corner, 0]]
     faces = inverse.reshape(-1)[tris]
-    uvs = np.asarray(tex, np.float64)[c[first_corner, 1]] if has_uv else None
-    normals = np.asarray(nor, np.float64)[c[first_corner, 2]] if has_n else None
+    uvs = tv[c[first_corner, 1]] if has_uv else None
+    normals = nv[c[first_corner, 2]] if has_n else None
     if normals is not None:
         # Orient each face's winding by its corner normals: exporters disagree on winding
         # more often than on normals, and back-face culling needs counter-clockwise faces.
-        fnorm = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-        flip = np.sum(fnorm * normals[faces].sum(axis=1), axis=1) < 0
+        e1 = vertices[faces[:, 1]] - vertices[faces[:, 0]]
+        e2 = vertices[faces[:, 2]] - vertices[faces[:, 0]]
+        flip = np.sum(np.cross(e1, e2) * normals[faces].sum(axis=1), axis=1) < 0
         faces[flip] = faces[flip][:, ::-1]
     return Mesh(vertices, faces, normals, uvs, name=name)
 

@@ -1,4 +1,4 @@
-"""The lighting pass: every pixel of a G-buffer shaded with a model's own ``eval_soa``.
+"""The lighting pass: each pixel of a G-buffer shaded with the model's own ``eval_soa``.
 
 Radiance convention (linear, in the units of the lights)::
 
@@ -22,7 +22,9 @@ Lights that cannot reach any covered pixel (``n.wi <= 0`` everywhere, tested
 in O(1) per light against a bound kept with the G-buffer) and lights of zero
 power are culled before the pass; the rest are packed into a fixed-capacity
 array and looped over with a traced trip count, so the compiled kernel is the
-same whatever the lights do.
+same whatever the lights do.  One light per pass over the pixels: fusing four
+lights into one pass was measured 5-10% faster for Cook-Torrance but 1.7x
+slower for the conductor models, and it compiles about 1 s longer.
 """
 
 from __future__ import annotations
@@ -39,18 +41,11 @@ from ..errors import BrdfError
 from ..models import Model, as_param_arrays, get_model
 from ._compile import counted
 from .gbuffer import GBuffer, slots
-from .raster import TILE, bucket
+from .raster import TILE, tile_grid
 from .scene import DirectionalLight, Light, PointLight
 
 #: colour channels of every rendered image
 CHANNELS = 3
-#: lights fused into one pass over the pixels (then single lights for the rest); measured: one
-#: pass per light costs a third more at 4 lights, the pass being bound by memory traffic
-LIGHTS_PER_STEP = 4
-#: compaction of covered tiles pays from this many active lights on (measured: benchmarks/render_speed.py)
-COMPACT_MIN_LIGHTS = 8
-#: ... and only where at most this fraction of the tiles is covered
-COMPACT_MAX_COVERAGE = 0.75
 
 
 # --- inputs at the edge -----------------------------------------------------------
@@ -75,7 +70,7 @@ def prepare_params(model: Model, params: Mapping | None, dtype=np.float32) -> di
     return out
 
 
-def _colour3(value, what: str) -> np.ndarray:
+def check_colour(value, what: str) -> np.ndarray:
     v = np.atleast_1d(np.asarray(value, np.float64))
     if v.shape not in ((1,), (3,)) or not np.all(np.isfinite(v)) or np.any(v < 0):
         raise BrdfError(f"{what}: expected one or three finite numbers >= 0, got {value!r}")
@@ -100,7 +95,7 @@ def pack_lights(lights: Sequence[Light], bound: np.ndarray | None = None, cull: 
         if cull and (not np.any(rgb > 0) or (bound is not None and not _can_reach(bound, x))):
             continue
         rows.append((x, rgb))
-    cap = max(4, LIGHTS_PER_STEP, 1 << max(0, len(lights) - 1).bit_length())
+    cap = max(4, 1 << max(0, len(lights) - 1).bit_length())
     lpos = np.tile(np.array([0.0, 0.0, 1.0, 0.0], dtype), (cap, 1))  # padding: a harmless direction, rgb 0
     lrgb = np.zeros((cap, 3), dtype)
     for k, (x, rgb) in enumerate(rows):
@@ -153,7 +148,7 @@ def _eval(model: Model, p, ix, iy, iz, ox, oy, oz):
 
 
 def _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background, model: Model):
-    """Radiance planes for G-buffer planes of any one shape ([H, W], or [tiles, 64] when compacted)."""
+    """Radiance planes over the G-buffer's [T, 64] planes."""
     mask = planes["mask"]
     n = (planes["nx"], planes["ny"], planes["nz"])
     p = (planes["px"], planes["py"], planes["pz"])
@@ -199,16 +194,8 @@ def _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background
         return tuple(acc[c] + _eval(model, chan[c], ix, iy, iz, ox, oy, oz) * (weight * lrgb[l, c])
                      for c in range(CHANNELS))
 
-    def step(j, acc):
-        # LIGHTS_PER_STEP lights fused in one pass over the pixels
-        for q in range(LIGHTS_PER_STEP):
-            acc = one(j * LIGHTS_PER_STEP + q, acc)
-        return acc
-
     zero = jnp.zeros_like(n[0])
-    full = n_active // LIGHTS_PER_STEP
-    acc = jax.lax.fori_loop(0, full, step, (zero,) * CHANNELS)
-    acc = jax.lax.fori_loop(full * LIGHTS_PER_STEP, n_active, one, acc)  # the rest, one light at a time
+    acc = jax.lax.fori_loop(0, n_active, one, (zero,) * CHANNELS)
     out = []
     for c in range(CHANNELS):
         rho = sum(_plane(chan[c][k]) for k in sl.diffuse) if sl.diffuse else 0.0
@@ -216,33 +203,18 @@ def _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background
     return tuple(out)
 
 
-def _to_tiles(a, tile):
-    """[H, W] -> [n_tiles + 1, tile * tile] (row-major tiles, zero-padded; the last row is a dummy tile)."""
-    h, w = a.shape
-    nty, ntx = -(-h // tile), -(-w // tile)
-    a = jnp.pad(a, ((0, nty * tile - h), (0, ntx * tile - w)))
-    a = a.reshape(nty, tile, ntx, tile).transpose(0, 2, 1, 3).reshape(nty * ntx, tile * tile)
-    return jnp.concatenate([a, jnp.zeros((1, tile * tile), a.dtype)])
-
-
-def _from_tiles(a, h, w, tile):
-    nty, ntx = -(-h // tile), -(-w // tile)
-    return a[: nty * ntx].reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile, ntx * tile)[:h, :w]
-
-
-@functools.partial(jax.jit, static_argnames=("model",))
+@functools.partial(jax.jit, static_argnames=("model", "size"))
 @counted("lighting")
-def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, tiles, *, model: Model):
-    if tiles is None:
-        return _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background, model)
-    # compacted: shade only the covered TILE x TILE tiles, gathered as rows, then scatter them back
-    h, w = planes["mask"].shape
-    sub = {k: _to_tiles(v, TILE)[tiles] for k, v in planes.items()}
-    out = _shade_pixels(sub, params, lpos, lrgb, n_active, eye, ambient, background, model)
+def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, tiles, *, model: Model, size):
+    """Shade the G-buffer's tiles, then lay them out as [H, W] planes on the background."""
+    out = _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background, model)
+    w, h = size
+    ntx, nty, n_tiles = tile_grid(size)
     full = []
     for c in range(CHANNELS):
-        dst = jnp.full((-(-h // TILE) * -(-w // TILE) + 1, TILE * TILE), background[c], out[c].dtype)
-        full.append(_from_tiles(dst.at[tiles].set(out[c], mode="promise_in_bounds"), h, w, TILE))
+        dst = jnp.full((n_tiles + 1, TILE * TILE), background[c], out[c].dtype)  # row n_tiles: padding
+        dst = dst.at[tiles].set(out[c], mode="promise_in_bounds")[:n_tiles]
+        full.append(dst.reshape(nty, ntx, TILE, TILE).transpose(0, 2, 1, 3).reshape(nty * TILE, ntx * TILE)[:h, :w])
     return tuple(full)
 
 
@@ -250,11 +222,9 @@ def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, tiles
 class Frame:
     """A rendered image: linear radiance planes (R, G, B) of ``[H, W]`` float32, and its G-buffer."""
 
-    planes: tuple[jax.Array, jax.Array, jax.Array]
-    gbuffer: GBuffer
+    planes: tuple[jax.Array, jax.Array, jax.Array] = dataclasses.field(repr=False)
+    gbuffer: GBuffer = dataclasses.field(repr=False)
     lights_shaded: int = 0
-    #: tiles the compacted lighting pass had room for (0: not compacted)
-    tile_capacity: int = 0
 
     @functools.cached_property
     def rgb(self) -> np.ndarray:
@@ -279,18 +249,12 @@ class Frame:
 
 def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None = None,
                   lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0), *,
-                  cull_lights: bool = True, compact: bool | None = None, tile_capacity: int = 0) -> Frame:
+                  cull_lights: bool = True) -> Frame:
     """Shade ``gbuffer`` with ``model`` and ``params`` under ``lights`` plus ``ambient``.
 
     Only the lighting kernel runs: a parameter, model or light change on a
     cached G-buffer costs one pass.  ``lights`` defaults to
     :func:`~brdffit.render.scene.default_lights`.
-
-    ``compact`` shades only the covered 8x8 tiles (gathered, shaded, scattered
-    back); None chooses it where the benchmark shows it pays: from
-    ``COMPACT_MIN_LIGHTS`` active lights on, with at most ``COMPACT_MAX_COVERAGE``
-    of the tiles covered.  ``tile_capacity`` keeps the compacted shape from
-    shrinking between frames (pass back ``Frame.tile_capacity``).
     """
     from .scene import default_lights
 
@@ -302,17 +266,9 @@ def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None =
     p = prepare_params(model, params, dtype)
     lights = default_lights() if lights is None else tuple(lights)
     lpos, lrgb, n_active = pack_lights(lights, gbuffer.bound, cull_lights, dtype)
-    occupied = gbuffer.tiles
-    if compact is None:
-        compact = n_active >= COMPACT_MIN_LIGHTS and len(occupied) <= COMPACT_MAX_COVERAGE * gbuffer.n_tiles
-    tiles, cap = None, 0
-    if compact:
-        cap = bucket(max(len(occupied), tile_capacity), floor=16)
-        tiles = np.full(cap, gbuffer.n_tiles, np.int32)
-        tiles[: len(occupied)] = occupied
-        tiles = jnp.asarray(tiles)
     planes = _shade(dict(gbuffer.planes), {k: jnp.asarray(v) for k, v in p.items()}, jnp.asarray(lpos),
                     jnp.asarray(lrgb), jnp.asarray(n_active, jnp.int32),
-                    jnp.asarray(gbuffer.camera.eye, dtype), jnp.asarray(_colour3(ambient, "ambient"), dtype),
-                    jnp.asarray(_colour3(background, "background"), dtype), tiles, model=model)
-    return Frame(planes, gbuffer, n_active, cap)
+                    jnp.asarray(gbuffer.camera.eye, dtype), jnp.asarray(check_colour(ambient, "ambient"), dtype),
+                    jnp.asarray(check_colour(background, "background"), dtype), jnp.asarray(gbuffer.tiles),
+                    model=model, size=tuple(gbuffer.size))
+    return Frame(planes, gbuffer, n_active)
