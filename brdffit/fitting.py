@@ -20,7 +20,6 @@ import functools
 import itertools
 import math
 import time
-import warnings
 from typing import Mapping, Sequence
 
 import jax
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import BrdfError
+from .io import check_enough_samples
 from .lm import MESSAGES, levenberg_marquardt
 from .models import Model, get_model
 from .params import Layout
@@ -281,9 +281,22 @@ def _solver(spec: Spec, method: str, max_steps: int, batched: bool, starts: bool
             r = residuals(spec, x, d)
             return x, 0.5 * r @ r, jnp.asarray(1), jnp.asarray(1)
     else:
+        shape = np.zeros(layout.size, bool)
+        shape[list(sp.shape_idx)] = True
+
         def solve(x0, d):
-            res = levenberg_marquardt(lambda x, d: residuals(spec, x, d), x0, lo, hi, (d,), max_steps=max_steps)
-            return res.x, res.cost, res.steps, res.status
+            fun = lambda x, d: residuals(spec, x, d)  # noqa: E731
+            steps = 0
+            if shape.any() and not shape.all():
+                # continuation: first move the lobe with the colours pinned (equal bounds freeze them),
+                # then everything; from a lobe in the wrong place, the colours would otherwise bend to
+                # fit it and can end in a false minimum (measured on a conductor's eta and k)
+                x0 = jnp.clip(x0, lo, hi)
+                pre = levenberg_marquardt(fun, x0, jnp.where(shape, lo, x0), jnp.where(shape, hi, x0), (d,),
+                                          max_steps=max_steps)
+                x0, steps = pre.x, pre.steps
+            res = levenberg_marquardt(fun, x0, lo, hi, (d,), max_steps=max_steps)
+            return res.x, res.cost, res.steps + steps, res.status
 
     fn = solve
     if starts:
@@ -295,16 +308,12 @@ def _solver(spec: Spec, method: str, max_steps: int, batched: bool, starts: bool
 
 @functools.lru_cache(maxsize=None)
 def _jac_fn(spec: Spec):
-    return jax.jit(lambda x, d: (residuals(spec, x, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x)))
+    """(residuals, Jacobian, prediction) at x: one compiled call."""
+    def run(x, d):
+        f = predict(spec, x, d)
+        return (residuals_from_prediction(spec, f, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x), f)
 
-
-@functools.lru_cache(maxsize=None)
-def _cost_fns(spec: Spec):
-    def cost(x, d):
-        r = residuals(spec, x, d)
-        return 0.5 * r @ r
-
-    return jax.jit(cost), jax.jit(jax.value_and_grad(cost))
+    return jax.jit(run)
 
 
 @functools.lru_cache(maxsize=None)
@@ -334,59 +343,81 @@ def _from_unit(layout: Layout, u):
     return np.clip(x, lo, hi)
 
 
-def _sobol(n: int, dim: int, seed: int) -> np.ndarray:
-    from scipy.stats import qmc
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
 
-    if dim == 0:
-        return np.zeros((n, 0))
-    m = max(1, math.ceil(math.log2(max(n, 2))))
-    return qmc.Sobol(dim, scramble=True, seed=seed).random_base2(m)[:n]
+
+@functools.lru_cache(maxsize=64)
+def _design(n: int, dim: int, seed: int) -> np.ndarray:
+    """n space-filling points in [0, 1)^dim: a Halton sequence with a random shift (Cranley-Patterson).
+
+    Written here rather than taken from scipy.stats.qmc: importing scipy.stats costs more
+    (0.5-2.7 s measured here) than a cold CLI fit has to spend.  Beyond 25 dimensions the
+    remaining coordinates are random.
+    """
+    rng = np.random.default_rng(seed)
+    out = rng.random((n, dim))
+    idx = np.arange(1, n + 1)
+    for j in range(min(dim, len(_PRIMES))):
+        b, f, r, k = _PRIMES[j], 1.0, np.zeros(n), idx.copy()
+        while np.any(k > 0):
+            f /= b
+            r += f * (k % b)
+            k //= b
+        out[:, j] = (r + rng.random()) % 1.0
+    return out
 
 
 DIFFUSE_NAMES = ("kd", "albedo", "rd")
 
 
-def initial_guess(spec: Spec, samples: SampleSet, d: dict, seed: int = 0) -> np.ndarray:
+def _diffuse_mask(spec: Spec) -> np.ndarray:
+    """Flat entries of the colour parameters named kd/albedo/rd (the diffuse floor)."""
+    return np.concatenate([np.full(n, s.per_channel and s.name.split(".")[-1] in DIFFUSE_NAMES)
+                           for s, n in zip(spec.model.params, spec.layout.sizes)])
+
+
+def initial_guess(spec: Spec, samples: SampleSet, d: Mapping, seed: int = 0) -> np.ndarray:
     """Data-driven start: diffuse level from the darkest samples, lobe shape from a coarse scan.
 
     Colour parameters named kd/albedo/rd start at pi times the 10th percentile of
     each channel (the floor a diffuse term explains); the shape parameters are
-    chosen from 64 space-filling candidates by their cost (with colours solved
-    exactly where variable projection applies), which finds the lobe width
-    from the peak without model-specific rules.
+    chosen from 32 space-filling candidates by their cost, with the colours
+    solved exactly where variable projection applies (else at their defaults).
+    This finds the lobe width from the peak without model-specific rules.
     """
     layout = spec.layout
     x = layout.default.copy()
-    i = 0
-    for s, n in zip(spec.model.params, layout.sizes):
-        base = s.name.split(".")[-1]
-        if s.per_channel and base in DIFFUSE_NAMES:
-            vals = np.where(samples.mask, samples.values, np.nan)
-            floor = np.nanpercentile(vals, 10, axis=0) * math.pi
-            x[i:i + n] = np.clip(np.nan_to_num(floor, nan=s.default), s.lower, s.upper)
-        i += n
+    diffuse = _diffuse_mask(spec)
+    if diffuse.any():
+        vals = np.where(samples.mask, samples.values, np.nan)
+        floor = np.nan_to_num(np.nanpercentile(vals, 10, axis=0) * math.pi, nan=0.5)
+        x[diffuse] = np.clip(np.tile(floor, diffuse.sum() // spec.n_channels), layout.lower[diffuse],
+                             layout.upper[diffuse])
     sp = _split(spec)
-    if not sp.shape_idx:
+    project = can_project(spec)
+    idx = np.array(sp.shape_idx, dtype=int)  # with projection, colours are solved for every candidate
+    if idx.size == 0:
         return x
-    idx = np.array(sp.shape_idx)
     n_cand = 32
     cands = np.repeat(x[None], n_cand, axis=0)
     unit = np.tile(_to_unit(layout, x), (n_cand - 1, 1))
-    unit[:, idx] = _sobol(n_cand - 1, len(idx), seed)
+    unit[:, idx] = _design(n_cand - 1, len(idx), seed)
     cands[1:, idx] = _from_unit(layout, unit)[:, idx]
     # the scan needs the lobe's position and width, not every sample: a fixed-size subsample
     # (evenly strided, so the shape is the same for every data set and nothing recompiles)
-    sub = {k: v[:: max(1, v.shape[0] // 1024)][:1024] for k, v in d.items()} if d["y"].shape[0] > 1024 else d
+    # (slicing the host arrays: indexing device arrays costs a dispatch per array)
+    n = d["y"].shape[0]
+    sub = {k: jnp.asarray(np.asarray(v)[:: max(1, n // 1024)][:1024] if n > 1024 else v) for k, v in d.items()}
     costs = np.asarray(_scan_fn(spec, can_project(spec))(jnp.asarray(cands), sub))
     costs = np.where(np.isfinite(costs), costs, np.inf)
     return cands[int(np.argmin(costs))]
 
 
 def space_filling_starts(spec: Spec, first: np.ndarray, k: int, seed: int) -> np.ndarray:
-    """``k`` starts: ``first`` then a scrambled Sobol design over the box (log scale where marked)."""
+    """``k`` starts: ``first`` then a shifted Halton design over the box (log scale where marked)."""
     if k <= 1:
         return first[None]
-    u = _sobol(k - 1, spec.layout.size, seed + 1)
+    u = _design(k - 1, spec.layout.size, seed + 1)
     return np.concatenate([first[None], _from_unit(spec.layout, u)])
 
 
@@ -487,7 +518,7 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     layout = spec.layout
     has_sigma = samples.sigma is not None
     n_used = int(samples.mask.sum())
-    r, jac = (np.asarray(a) for a in _jac_fn(spec)(jnp.asarray(x), d))
+    r, jac, f = (np.asarray(a) for a in _jac_fn(spec)(jnp.asarray(x), d))
     r, cov, at_bound, ev = _uncertainty(spec, x, r, jac, n_used, has_sigma)
     col = np.linalg.norm(jac, axis=0)
     col_ok = col > 1e-9 * max(col.max(), 1e-300)
@@ -496,7 +527,7 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     sd = np.sqrt(np.abs(np.diagonal(cov)))
     sd = np.where(col_ok, sd, np.inf)
     sd[at_bound] = np.nan
-    f = np.asarray(predict(spec, jnp.asarray(x), d))[: samples.n]
+    f = f[: samples.n]
     err = np.where(samples.mask, f - samples.values, 0.0)
     rmse = float(np.sqrt(np.sum(err**2) / max(n_used, 1)))
     rss = float(r @ r)
@@ -526,11 +557,7 @@ def _check(samples: SampleSet, model: Model, loss: str, optimizer: str, starts: 
         raise BrdfError(f"unknown optimizer '{optimizer}' (known: {', '.join(OPTIMIZERS)})")
     if starts < 1:
         raise BrdfError(f"--starts must be at least 1, not {starts}")
-    n_par = Layout(model, n_channels).size
-    n_used = int(samples.mask.sum())
-    if n_used <= n_par:
-        src = samples.provenance.get("path", "the samples")
-        raise BrdfError(f"{src}: {n_used} usable values are too few for the {n_par} parameters of '{model.name}'")
+    check_enough_samples(samples, model, Layout(model, n_channels).size)
 
 
 def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: str = "wls", starts: int = 1,
@@ -538,9 +565,9 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
         use_weights: bool = True) -> FitResult:
     """Fit ``model`` to ``samples``; returns a :class:`FitResult`.
 
-    ``starts > 1`` runs a multi-start: the data-driven guess plus a scrambled
-    Sobol design over the parameter box, solved as one vmapped batch; the best
-    is kept.  ``x0`` (a parameter dict) replaces the data-driven guess.
+    ``starts > 1`` runs a multi-start: the data-driven guess plus a randomly
+    shifted Halton design over the parameter box, solved as one vmapped batch;
+    the best is kept.  ``x0`` (a parameter dict) replaces the data-driven guess.
     """
     model = get_model(model)
     c = samples.n_channels
@@ -555,7 +582,8 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
         raise BrdfError(f"optimizer 'varpro' needs a model affine in its colour parameters and loss wls or cosine "
                         f"('{model.name}' with loss '{loss}' is not)")
     t0 = time.perf_counter()
-    d = {k: jnp.asarray(v) for k, v in prepare_data(samples, loss, use_weights=use_weights).items()}
+    d_host = prepare_data(samples, loss, use_weights=use_weights)
+    d = {k: jnp.asarray(v) for k, v in d_host.items()}
     layout = spec.layout
     if x0 is not None:
         from .params import broadcast_channels
@@ -564,7 +592,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
             model, {**model.defaults(), **x0}, c).items()})
         first = np.clip(first, layout.lower, layout.upper)
     else:
-        first = initial_guess(spec, samples, d, seed)
+        first = initial_guess(spec, samples, d_host, seed)
     x_starts = space_filling_starts(spec, first, starts, seed)
     if method in ("varpro", "lm"):
         solve = _solver(spec, method, max_steps, False, True)
@@ -640,8 +668,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
         group += [group[0]] * (chunk - real)
         datas = [prepare_data(s, loss, n_pad) for s in group]
         stacked = {k: np.stack([dd[k] for dd in datas]) for k in datas[0]}
-        x0 = np.stack([initial_guess(spec, s, {k: jnp.asarray(v) for k, v in dd.items()})
-                       for s, dd in zip(group, datas)])
+        x0 = np.stack([initial_guess(spec, s, dd) for s, dd in zip(group, datas)])
         args = [jnp.asarray(x0), {k: jnp.asarray(v) for k, v in stacked.items()}]
         if sharding is not None:
             args = jax.device_put(args, sharding)
@@ -659,10 +686,6 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
 def fit_channels_separately(samples: SampleSet, model, **kw) -> list[FitResult]:
     """One fit per channel, as a batch (channels as independent materials)."""
     return fit_batch([samples.select_channels(i) for i in range(samples.n_channels)], model, **kw)
-
-
-def suppress_jaxopt_warning():
-    warnings.filterwarnings("ignore", message=".*jaxopt.*", category=DeprecationWarning)
 
 
 __all__ = ["LOSSES", "OPTIMIZERS", "FitResult", "Spec", "compare", "fit", "fit_batch", "initial_guess",

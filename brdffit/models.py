@@ -72,11 +72,6 @@ class Model:
     def defaults(self) -> dict[str, float]:
         return {p.name: p.default for p in self.params}
 
-    @property
-    def uses_roughness(self) -> bool:
-        """Whether any shape parameter exists (a renderer needs a roughness target)."""
-        return any(not p.per_channel for p in self.params)
-
     def eval_soa(self, params: Mapping, ix, iy, iz, ox, oy, oz):
         """Evaluate with one array per direction component (struct of arrays).
 

@@ -96,8 +96,6 @@ def run(args):
     samples = io.load_samples(args.file, radians=args.radians or None, positions=args.merl_positions)
     kw = dict(optimizer=args.optimizer, loss=args.loss, starts=args.starts, seed=args.seed,
               max_steps=args.max_steps, loss_scale=args.loss_scale, use_weights=not args.no_weights)
-    for m in models:
-        io.check_enough_samples(samples, m)
     results = fitting.compare(samples, models, **kw) if len(models) > 1 else [fitting.fit(samples, models[0], **kw)]
     for r in results:
         print_fit(r)

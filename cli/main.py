@@ -62,6 +62,9 @@ def main(argv=None) -> int:
         return 2
     try:
         return int(args.run(args) or 0)
+    except BrokenPipeError:  # output piped into `head`: not an error of ours
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("brdffit: interrupted", file=sys.stderr)
         return 130
