@@ -22,7 +22,8 @@ def add_parser(sub):
     p.add_argument("--param", "-p", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter, per channel as kd=0.5,0.3,0.2")
     p.add_argument("--compare", action="store_true",
-                   help="render all fits/models side by side under the same light, labelled")
+                   help="render every fit of each file, and every --model, side by side under the same light, "
+                        "labelled (without it a file of several fits renders its best one)")
     p.add_argument("--scene", default="sphere", metavar="sphere|plane|PATH.obj", help="what to draw (default sphere)")
     p.add_argument("--size", default="512,512", metavar="W,H", help="image size in pixels (default 512,512)")
     p.add_argument("--light", action="append", default=[], metavar="SPEC", help=LIGHT_HELP)
@@ -104,7 +105,7 @@ def _entries(args):
 
     entries = []
     for path in args.fits:
-        entries.extend(load_fit(path))
+        entries.extend(load_fit(path, every=args.compare))  # the best fit, or with --compare every fit
     for name in args.model:
         m = brdffit.get_model(name)
         entries.append(FitEntry(m, {}, label=m.name))
@@ -145,7 +146,7 @@ def run(args):
 
     from brdffit.errors import BrdfError
     from brdffit.render import Camera, Comparison, Needs, Renderer, gbuffer_images, write_png
-    from brdffit.render.shade import _colour3
+    from brdffit.render.shade import check_colour
 
     # everything is checked before anything is rendered or written
     size = parse_size(args.size)
@@ -158,9 +159,9 @@ def run(args):
     if not math.isfinite(args.exposure):
         raise BrdfError(f"--exposure {args.exposure}: must be finite")
     lights = [parse_light(t) for t in args.light] or None
-    ambient = _colour3(_numbers(args.ambient, "--ambient", (1, 3)), "--ambient")
-    background = _colour3(_numbers(args.background, "--background", (1, 3)), "--background")
-    camera = Camera(_numbers(args.eye, "--eye") if args.eye else (0.0, 0.0, 3.5), _numbers(args.target, "--target"),
+    ambient = check_colour(_numbers(args.ambient, "--ambient", (1, 3)), "--ambient")
+    background = check_colour(_numbers(args.background, "--background", (1, 3)), "--background")
+    camera = Camera(_numbers(args.eye, "--eye") if args.eye else Camera().eye, _numbers(args.target, "--target"),
                     fov=args.fov)
     entries = _entries(args)
     scene = _scene(args)

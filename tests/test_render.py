@@ -13,10 +13,10 @@ import pytest
 
 import brdffit
 from brdffit.errors import BrdfError
-from brdffit.render import (Camera, DirectionalLight, Mesh, Needs, Object, Plane, PointLight, Renderer, Scene, Sphere,
+from brdffit.render import (Camera, DirectionalLight, Mesh, Needs, Object, Plane, PointLight, Renderer, Scene,
                             Texture, Transform, geometry_pass, lighting_pass, load_obj, parse_obj, read_exr, render,
                             write_obj)
-from brdffit.render.image import atomic_path
+from brdffit.atomic import atomic_path
 
 SIZE = (40, 32)  # one small size for every test: the kernels compile once
 CAM = Camera(eye=(0.3, 0.4, 3.2), fov=45.0)
@@ -278,14 +278,24 @@ def test_renderer_reuses_the_gbuffer_and_compiles_once(icosphere_obj):
                                            PointLight((-1, 2, 3))], ambient=0.1)
         assert (r.geometry_passes, r.lighting_passes) == (1, 4)
         assert r.compiles == warm  # parameters and lights: the same kernel
-        for k in range(6):
-            r.render("cook_torrance", params, camera=CAM.orbit(yaw=15.0 * k, pitch=3.0 * k))
-        assert r.geometry_passes == 7
-        assert r.compiles - warm <= (1 if scene != "sphere" else 0)  # at most one capacity growth
+        obj = r.scene.objects[0]
+        views = [(CAM.orbit(yaw=15.0 * k, pitch=3.0 * k), obj) for k in range(1, 6)]
+        views += [(CAM, Object(obj.shape, Transform(position=(0.1 * k, 0.0, 0.0), rotation=(0.0, 10.0 * k, 0.0),
+                                                    scale=obj.transform.scale))) for k in range(1, 4)]
+        for cam, o in views:  # camera orbits and object moves, as a viewer's sliders make them
+            r.render("cook_torrance", params, camera=cam, scene=Scene((o,)))
+        assert r.geometry_passes == 1 + len(views)
+        grown = r.compiles  # capacities grow to fit the views: a few compiles at most, once
+        assert grown - warm <= 4
+        for cam, o in views:  # and then never again for those views
+            r.render("cook_torrance", {"kd": 0.3}, camera=cam, scene=Scene((o,)))
+        assert r.compiles == grown and r.geometry_passes == 1 + 2 * len(views)
+        r.render("cook_torrance", params, camera=CAM, scene=Scene((obj,)))
+        n = r.geometry_passes
         r.render("ward", {})  # reads tangents: geometry again, with them
-        assert r.geometry_passes == 8 and "tangent" in r.gbuffer.targets
+        assert r.geometry_passes == n + 1 and "tangent" in r.gbuffer.targets
         r.render("cook_torrance", {})
-        assert r.geometry_passes == 8  # the G-buffer with tangents serves the isotropic model too
+        assert r.geometry_passes == n + 1  # the G-buffer with tangents serves the isotropic model too
 
 
 def test_lights_that_cannot_reach_are_culled_without_changing_the_image():
@@ -298,6 +308,21 @@ def test_lights_that_cannot_reach_are_culled_without_changing_the_image():
     assert culled.lights_shaded == 1 and kept.lights_shaded == 3
     np.testing.assert_array_equal(culled.rgb, kept.rgb)
     assert lighting_pass(gb, "cook_torrance", {}, [PointLight(intensity=0.0)]).lights_shaded == 0
+
+
+@pytest.mark.parametrize("scene", ["sphere", "plane", "mesh"])
+def test_only_covered_tiles_are_held_and_skipping_the_rest_changes_nothing(scene, icosphere_obj):
+    scene = load_obj(icosphere_obj) if scene == "mesh" else scene
+    cam = CAM.orbit(yaw=20.0, distance=6.0)
+    lights = [PointLight((2.0, 2.0, 3.0), intensity=9.0), DirectionalLight((0.0, 1.0, 0.3))]
+    gb = geometry_pass(scene, cam, SIZE)
+    every = geometry_pass(scene, cam, SIZE, all_tiles=True)
+    assert gb.tiles_used < every.tiles_used == every.n_tiles
+    # no covered pixel outside the held tiles (the tile tests are conservative)
+    assert np.array_equal(gb.mask, every.mask)
+    a = lighting_pass(gb, "cook_torrance", {}, lights, 0.05, (0.1, 0.2, 0.3)).rgb
+    b = lighting_pass(every, "cook_torrance", {}, lights, 0.05, (0.1, 0.2, 0.3)).rgb
+    np.testing.assert_array_equal(a, b)
 
 
 def test_brdffit_render_works_before_and_after_the_package_import():
@@ -329,7 +354,15 @@ def test_fit_files_channels_and_errors(tmp_path):
                                   lights=[PointLight((1.0, 2.0, 3.0))])
     assert np.array_equal(f.rgb[..., 0], f.rgb[..., 1]) and np.array_equal(f.rgb[..., 0], f.rgb[..., 2])
     two = {"fits": [{"model": "lambert", "params": {"albedo": 0.5}}, {"model": "phong", "label": "shiny"}]}
-    assert [e.label for e in load_fit(two)] == ["lambert", "shiny"]
+    assert [e.label for e in load_fit(two, every=True)] == ["lambert", "shiny"]
+    with pytest.raises(BrdfError, match="--compare"):
+        load_fit(two)
+    # as `brdffit fit --model a,b` writes it: the best fit at the top level, all of them under 'fits'
+    best = {"model": "lambert", "params": {"albedo": [0.5, 0.4, 0.3]}, "channels": ["r", "g", "b"], "rmse": 0.1}
+    written = {**best, "fits": [best, {"model": "phong", "params": {"kd": [0.1, 0.2, 0.3], "ks": 1.0},
+                                       "channels": ["r", "g", "b"]}], "best": "lambert"}
+    assert [e.model.name for e in load_fit(written)] == ["lambert"]
+    assert [e.model.name for e in load_fit(written, every=True)] == ["lambert", "phong"]
     with pytest.raises(BrdfError, match="2 channels"):
         load_fit({"model": "lambert", "params": {"albedo": [0.4, 0.5]}, "channels": ["a", "b"]})
     with pytest.raises(BrdfError, match="3 values for 1 channels"):
