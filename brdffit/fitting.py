@@ -198,6 +198,27 @@ def _patterns(k: int) -> np.ndarray:
     return np.array(list(itertools.product((0, 1, 2), repeat=k)), dtype=np.int32)
 
 
+def _spd_solve(a, b):
+    """Solve a x = b for a small symmetric positive definite a by an unrolled Cholesky.
+
+    K is static and at most 6 here; unrolled elementwise arithmetic fuses with the rest of the
+    step, where a batched LAPACK call per pattern and channel measured slower on the CPU.
+    """
+    k = a.shape[-1]
+    chol = [[None] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            v = a[i, j] - sum(chol[i][m] * chol[j][m] for m in range(j))
+            chol[i][j] = jnp.sqrt(jnp.maximum(v, 1e-300)) if i == j else v / chol[j][j]
+    y = []
+    for i in range(k):
+        y.append((b[i] - sum(chol[i][m] * y[m] for m in range(i))) / chol[i][i])
+    x = [None] * k
+    for i in reversed(range(k)):
+        x[i] = (y[i] - sum(chol[m][i] * x[m] for m in range(i + 1, k))) / chol[i][i]
+    return jnp.stack(x)
+
+
 def _box_lstsq(gram, rhs, const, lo, hi, patterns):
     """min_c c'Gc - 2 b'c + const over lo <= c <= hi, exactly, by enumerating active sets (small K)."""
     scale = jnp.sqrt(jnp.maximum(jnp.diagonal(gram), 1e-300))
@@ -209,7 +230,7 @@ def _box_lstsq(gram, rhs, const, lo, hi, patterns):
         g = jnp.where(both, gram, 0.0) / (scale[:, None] * scale[None, :])
         g = g + jnp.diag(jnp.where(free, 1e-12, 1.0))
         b = jnp.where(free, rhs - gram @ jnp.where(free, 0.0, fixed), 0.0) / scale
-        c = jnp.where(free, jnp.linalg.solve(g, b) / scale, fixed)
+        c = jnp.where(free, _spd_solve(g, b) / scale, fixed)
         feasible = jnp.all(jnp.where(free, (c >= lo - 1e-12) & (c <= hi + 1e-12), True))
         cost = c @ gram @ c - 2.0 * rhs @ c + const
         return jnp.clip(c, lo, hi), jnp.where(feasible, cost, jnp.inf)
@@ -223,9 +244,11 @@ def project_colours(spec: Spec, theta, d, lo_c, hi_c):
     b0, b = _basis(spec, theta, d)
     w2 = d["w"] ** 2  # (N, C)
     t = d["y"] - b0[:, None]
-    gram = jnp.einsum("nk,nc,nl->ckl", b, w2, b)
-    rhs = jnp.einsum("nk,nc,nc->ck", b, w2, t)
-    const = jnp.einsum("nc,nc->c", w2, t * t)
+    k = b.shape[1]
+    # the sums over samples as matrix products: (N, K*K)' (N, C), (N, K)' (N, C)
+    gram = ((b[:, :, None] * b[:, None, :]).reshape(-1, k * k).T @ w2).T.reshape(-1, k, k)
+    rhs = (b.T @ (w2 * t)).T
+    const = jnp.sum(w2 * t * t, axis=0)
     pats = jnp.asarray(_patterns(b.shape[1]))
     cols = jax.vmap(lambda g, r, c0: _box_lstsq(g, r, c0, lo_c, hi_c, pats))(gram, rhs, const)  # (C, K)
     return cols.T, b0, b
