@@ -14,12 +14,20 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
+def _cache_root() -> str | None:
+    """brdffit's cache folder (``BRDFFIT_CACHE_DIR``, else the user's cache), None when switched off."""
+    if os.environ.get("BRDFFIT_NO_CACHE"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.environ.get("BRDFFIT_CACHE_DIR") or os.path.join(base, "brdffit")
+
+
 def _enable_compilation_cache() -> None:
     """Persistent XLA cache in the user's cache folder: a second CLI run skips compilation."""
-    if os.environ.get("BRDFFIT_NO_CACHE"):
+    root = _cache_root()
+    if root is None:
         return
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.environ.get("BRDFFIT_CACHE_DIR") or os.path.join(base, "brdffit", "jax")
+    path = os.path.join(root, "jax")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:

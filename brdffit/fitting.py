@@ -28,8 +28,9 @@ import numpy as np
 
 from .errors import BrdfError
 from .io import check_enough_samples
+from .aot import cached
 from .lm import MESSAGES, levenberg_marquardt
-from .models import Model, get_model
+from .models import Model, get_model, is_builtin
 from .params import Layout
 from .samples import SampleSet
 
@@ -326,7 +327,13 @@ def _solver(spec: Spec, method: str, max_steps: int, batched: bool, starts: bool
         fn = jax.vmap(fn, in_axes=(0, None))
     if batched:
         fn = jax.vmap(fn, in_axes=(0, 0))
-    return jax.jit(fn)
+    # batches may arrive sharded over devices: those are traced as usual, not exported
+    return cached(f"solve/{_name(spec)}/{method}/{max_steps}/{starts}", jax.jit(fn),
+                  enabled=is_builtin(spec.model) and not batched)
+
+
+def _name(spec: Spec) -> str:
+    return f"{spec.model.name}/{spec.n_channels}/{spec.loss}/{spec.loss_scale!r}"
 
 
 @functools.lru_cache(maxsize=None)
@@ -336,7 +343,7 @@ def _jac_fn(spec: Spec):
         f = predict(spec, x, d)
         return (residuals_from_prediction(spec, f, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x), f)
 
-    return jax.jit(run)
+    return cached(f"jac/{_name(spec)}", jax.jit(run), enabled=is_builtin(spec.model))
 
 
 @functools.lru_cache(maxsize=None)
@@ -348,7 +355,8 @@ def _scan_fn(spec: Spec, project: bool):
         r = varpro_residuals(spec, x[idx], d) if project else residuals(spec, x, d)
         return 0.5 * r @ r
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+    return cached(f"scan/{_name(spec)}/{project}", jax.jit(jax.vmap(one, in_axes=(0, None))),
+                  enabled=is_builtin(spec.model))
 
 
 # --- initial guess and space-filling starts -------------------------------------------------------

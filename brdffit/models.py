@@ -423,6 +423,16 @@ def list_models() -> list[str]:
     return list(_REGISTRY)
 
 
+_BUILTIN = dict(_REGISTRY)
+
+
+def is_builtin(model: Model) -> bool:
+    """Whether ``model`` is made only of the models brdffit ships (safe to cache on disk by name)."""
+    parts = model.name.split("+")
+    return all(_BUILTIN.get(p) is not None and _REGISTRY.get(p) is _BUILTIN[p] for p in parts) and (
+        model is get_model(model.name))
+
+
 #: The six models of the thesis, in its order.
 THESIS_MODELS = ("lambert", "oren_nayar", "phong", "blinn_phong", "cook_torrance", "ward", "ward_iso")
 
