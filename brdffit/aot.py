@@ -34,13 +34,11 @@ def _source_hash() -> str:
 _SOURCE = None
 
 
-def _key(name: str, args) -> str:
+def _key(name: str, sig) -> str:
     global _SOURCE
     if _SOURCE is None:
         _SOURCE = _source_hash()
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    sig = repr((name, str(tree), [(tuple(a.shape), str(a.dtype)) for a in leaves], _SOURCE))
-    return hashlib.sha256(sig.encode()).hexdigest()[:32]
+    return hashlib.sha256(repr((name, str(sig[0]), sig[1], _SOURCE)).encode()).hexdigest()[:32]
 
 
 class cached:
@@ -55,10 +53,11 @@ class cached:
     def __call__(self, *args):
         if self.dir is None:
             return self.fn(*args)
-        key = _key(self.name, args)
-        call = self._calls.get(key)
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        sig = (tree, tuple((a.shape, a.dtype) for a in leaves))  # cheap, hashable: the in-process key
+        call = self._calls.get(sig)
         if call is None:
-            call = self._calls[key] = self._load_or_export(key, args)
+            call = self._calls[sig] = self._load_or_export(_key(self.name, sig), args)
         return call(*args)
 
     def _load_or_export(self, key, args):

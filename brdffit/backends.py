@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .fitting import Spec, _jac_fn, residuals
+from .fitting import Spec, residuals
 
 
 # --- bounds for unconstrained solvers: the sine transform (MINUIT; James and Roos 1975) ---------
@@ -137,12 +137,17 @@ def _nlopt(method: str, spec: Spec, x0, d, max_steps: int):
 def _scipy(spec: Spec, x0, d, max_steps: int):
     from scipy.optimize import least_squares
 
-    f = _jac_fn(spec)
+    f = _residual_and_jac(spec)
     lo, hi = spec.layout.lower, spec.layout.upper
     sol = least_squares(lambda x: np.asarray(f(jnp.asarray(x), d)[0]), np.clip(x0, lo, hi),
                         jac=lambda x: np.asarray(f(jnp.asarray(x), d)[1]), bounds=(lo, hi), method="trf",
                         x_scale="jac", max_nfev=max_steps * 5)
     return sol.x, float(sol.cost), int(sol.nfev), 1 if sol.status > 0 else 0
+
+
+@functools.lru_cache(maxsize=None)
+def _residual_and_jac(spec: Spec):
+    return jax.jit(lambda x, d: (residuals(spec, x, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x)))
 
 
 def run(method: str, spec: Spec, x0, d, max_steps: int):

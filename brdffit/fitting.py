@@ -338,10 +338,12 @@ def _name(spec: Spec) -> str:
 
 @functools.lru_cache(maxsize=None)
 def _jac_fn(spec: Spec):
-    """(residuals, Jacobian, prediction) at x: one compiled call."""
+    """(r.r, J'J, prediction) at x: one compiled call; the (M, P) Jacobian never leaves it."""
     def run(x, d):
         f = predict(spec, x, d)
-        return (residuals_from_prediction(spec, f, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x), f)
+        r = residuals_from_prediction(spec, f, d)
+        jac = jax.jacfwd(lambda z: residuals(spec, z, d))(x)
+        return r @ r, jac.T @ jac, f
 
     return cached(f"jac/{_name(spec)}", jax.jit(run), enabled=is_builtin(spec.model))
 
@@ -504,7 +506,7 @@ class FitResult:
         }
 
 
-def _uncertainty(spec: Spec, x, r, jac, n_used, has_sigma):
+def _uncertainty(spec: Spec, x, rr, jtj, n_used, has_sigma):
     """Gauss-Newton covariance at the optimum, in the natural parameters."""
     lo, hi = spec.layout.lower, spec.layout.upper
     span = hi - lo
@@ -512,16 +514,15 @@ def _uncertainty(spec: Spec, x, r, jac, n_used, has_sigma):
     free = ~at_bound
     p = len(x)
     cov = np.full((p, p), np.nan)
-    jf = jac[:, free]
-    a = jf.T @ jf
+    a = jtj[np.ix_(free, free)]
     dof = max(n_used - int(free.sum()), 1)
-    s2 = 1.0 if has_sigma else float(r @ r) / dof
+    s2 = 1.0 if has_sigma else float(rr) / dof
     scale = np.sqrt(np.maximum(np.diagonal(a), 1e-300))
     an = a / np.outer(scale, scale)
     eig = np.linalg.eigh(an) if an.size else (np.ones(1), np.ones((1, 1)))
     inv = np.linalg.pinv(an, rcond=1e-14) / np.outer(scale, scale)
     cov[np.ix_(free, free)] = s2 * inv
-    return r, cov, at_bound, eig
+    return cov, at_bound, eig
 
 
 def _identifiability(labels, free, cov, eig, jac_col_ok):
@@ -549,9 +550,10 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     layout = spec.layout
     has_sigma = samples.sigma is not None
     n_used = int(samples.mask.sum())
-    r, jac, f = (np.asarray(a) for a in _jac_fn(spec)(jnp.asarray(x), d))
-    r, cov, at_bound, ev = _uncertainty(spec, x, r, jac, n_used, has_sigma)
-    col = np.linalg.norm(jac, axis=0)
+    rss, jtj, f = (np.asarray(a) for a in _jac_fn(spec)(jnp.asarray(x), d))
+    rss = float(rss)
+    cov, at_bound, ev = _uncertainty(spec, x, rss, jtj, n_used, has_sigma)
+    col = np.sqrt(np.maximum(np.diagonal(jtj), 0.0))
     col_ok = col > 1e-9 * max(col.max(), 1e-300)
     labels = layout.labels
     warns, corr = _identifiability(labels, ~at_bound, cov, ev, col_ok)
@@ -561,7 +563,6 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     f = f[: samples.n]
     err = np.where(samples.mask, f - samples.values, 0.0)
     rmse = float(np.sqrt(np.sum(err**2) / max(n_used, 1)))
-    rss = float(r @ r)
     p = len(x)
     loglik_term = n_used * math.log(max(rss, 1e-300) / n_used)
     status = int(status)
