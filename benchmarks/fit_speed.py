@@ -15,19 +15,6 @@ import time
 import numpy as np
 
 
-def numpy_cook_torrance(x, wi, wo):
-    kd, f0, r = x[0:3], x[3:6], x[6]
-    h = wi + wo
-    h /= np.linalg.norm(h, axis=-1, keepdims=True)
-    nh, ni, no, hv = h[:, 2], wi[:, 2], wo[:, 2], np.sum(h * wo, -1)
-    a = r * r
-    d = a * a / (np.pi * (nh**2 * (a * a - 1) + 1) ** 2)
-    k = (r + 1) ** 2 / 8
-    g = ni / (ni * (1 - k) + k) * no / (no * (1 - k) + k)
-    f = f0 + (1 - f0) * (1 - hv[:, None]) ** 5
-    return kd / np.pi + (d * g / (4 * ni * no))[:, None] * f
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=10000)
@@ -38,6 +25,7 @@ def main():
 
     import brdffit
     from brdffit import fitting, synth
+    from brdffit.bench import numpy_cook_torrance
 
     truth = {"kd": [0.5, 0.2, 0.1], "f0": [0.04, 0.05, 0.06], "roughness": 0.3}
     s, _ = synth.generate("cook_torrance", truth, "hemisphere", seed=0, noise=synth.Instrument(gain=0.01), n=args.n)

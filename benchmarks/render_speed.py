@@ -31,6 +31,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import brdffit  # noqa: E402
+from brdffit.bench import timeit  # noqa: E402
 from brdffit.render import (TRACES, Camera, DirectionalLight, Needs, Object, Plane, PointLight, Renderer,  # noqa: E402
                             Scene, Transform, compile_count, default_lights, geometry_pass, lighting_pass, load_obj,
                             tonemap, write_exr, write_obj, write_png)
@@ -42,19 +43,6 @@ MODEL = "cook_torrance"
 
 def ready(x):
     return jax.block_until_ready(x.planes if hasattr(x, "planes") else x)
-
-
-def timeit(fns: dict, repeat: int) -> dict:
-    """Interleaved runs of each callable: name -> (min ms, median ms)."""
-    for f in fns.values():
-        f()
-    ts = {k: [] for k in fns}
-    for _ in range(repeat):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            ts[k].append(time.perf_counter() - t0)
-    return {k: (1e3 * min(v), 1e3 * float(np.median(v))) for k, v in ts.items()}
 
 
 def row(label: str, t, extra: str = "") -> None:

@@ -310,17 +310,21 @@ def _solver(spec: Spec, method: str, max_steps: int, batched: bool, starts: bool
 
         def solve(x0, d):
             fun = lambda x, d: residuals(spec, x, d)  # noqa: E731
-            steps = 0
-            if shape.any() and not shape.all():
-                # continuation: first move the lobe with the colours pinned (equal bounds freeze them),
-                # then everything; from a lobe in the wrong place, the colours would otherwise bend to
-                # fit it and can end in a false minimum (measured on a conductor's eta and k)
-                x0 = jnp.clip(x0, lo, hi)
-                pre = levenberg_marquardt(fun, x0, jnp.where(shape, lo, x0), jnp.where(shape, hi, x0), (d,),
-                                          max_steps=max_steps)
-                x0, steps = pre.x, pre.steps
+            x0 = jnp.clip(x0, lo, hi)
             res = levenberg_marquardt(fun, x0, lo, hi, (d,), max_steps=max_steps)
-            return res.x, res.cost, res.steps + steps, res.status
+            if not (shape.any() and not shape.all()):
+                return res.x, res.cost, res.steps, res.status
+            # and a continuation from the same start: first move the lobe with the colours pinned (equal
+            # bounds freeze them), then everything.  Each of the two paths alone was measured to end in a
+            # false minimum on some data (the direct one on a conductor's eta and k, the continuation on
+            # cook_torrance from its defaults); both run, the better is kept.
+            pre = levenberg_marquardt(fun, x0, jnp.where(shape, lo, x0), jnp.where(shape, hi, x0), (d,),
+                                      max_steps=max_steps)
+            alt = levenberg_marquardt(fun, pre.x, lo, hi, (d,), max_steps=max_steps)
+            take = alt.cost < res.cost
+            pick = lambda a, b: jnp.where(take, a, b)  # noqa: E731
+            return (pick(alt.x, res.x), pick(alt.cost, res.cost), res.steps + pre.steps + alt.steps,
+                    pick(alt.status, res.status))
 
     fn = solve
     if starts:
@@ -519,21 +523,23 @@ def _uncertainty(spec: Spec, x, rr, jtj, n_used, has_sigma):
     s2 = 1.0 if has_sigma else float(rr) / dof
     scale = np.sqrt(np.maximum(np.diagonal(a), 1e-300))
     an = a / np.outer(scale, scale)
-    eig = np.linalg.eigh(an) if an.size else (np.ones(1), np.ones((1, 1)))
     inv = np.linalg.pinv(an, rcond=1e-14) / np.outer(scale, scale)
     cov[np.ix_(free, free)] = s2 * inv
+    # degeneracy is judged on every parameter, those on a bound too: a parameter the data cannot
+    # determine often drifts to a bound, and must be named all the same
+    full = np.sqrt(np.maximum(np.diagonal(jtj), 1e-300))
+    eig = np.linalg.eigh(jtj / np.outer(full, full))
     return cov, at_bound, eig
 
 
 def _identifiability(labels, free, cov, eig, jac_col_ok):
     out = []
-    bad = [lab for lab, ok, f in zip(labels, jac_col_ok, free) if f and not ok]
+    bad = [lab for lab, ok in zip(labels, jac_col_ok) if not ok]
     if bad:
         out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
     ev, vec = eig
-    free_labels = [lab for lab, f in zip(labels, free) if f]
     for k in np.flatnonzero(ev < 1e-8 * max(ev.max(initial=0.0), 1e-300)):
-        names = [lab for lab, v in zip(free_labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
+        names = [lab for lab, v in zip(labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
         if len(names) > 1:
             out.append(f"not identifiable from these samples: only a combination of {', '.join(names)} is "
                        f"determined (normal matrix condition > 1e8)")
@@ -557,6 +563,10 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     col_ok = col > 1e-9 * max(col.max(), 1e-300)
     labels = layout.labels
     warns, corr = _identifiability(labels, ~at_bound, cov, ev, col_ok)
+    dof = max(n_used - len(x), 1)
+    if has_sigma and spec.loss in LINEAR_LOSSES and rss / dof > 10:
+        warns.append(f"the fit does not explain the data within their sigmas (reduced chi-square {rss / dof:.3g}): "
+                     f"a false minimum (try --starts 16), a model that does not fit, or sigmas too small")
     sd = np.sqrt(np.abs(np.diagonal(cov)))
     sd = np.where(col_ok, sd, np.inf)
     sd[at_bound] = np.nan

@@ -10,6 +10,7 @@ from conftest import interior_params, random_dirs, run_cli
 
 import brdffit
 from brdffit.errors import BrdfError
+from brdffit.stress import extreme_param_sets, stress_directions
 
 ALL = brdffit.list_models() + ["lambert+ggx", "oren_nayar+beckmann+ggx"]
 PI = math.pi
@@ -263,29 +264,7 @@ def test_jit_vmap_and_gradients(name, rng):
 
 
 # --- numerical stability: no NaN, ever ---------------------------------------------------
-def stress_directions():
-    """theta 0, 89.999 deg, wi = wo, mirror pairs, below the horizon, grazing opposite pairs."""
-    thetas = [0.0, 1e-6, 30.0, 60.0, 89.0, 89.999]
-    out = []
-    for ti in thetas:
-        for to in thetas:
-            for dphi in (0.0, 90.0, 180.0):
-                out.append((d(ti, 0), d(to, dphi)))
-    out += [(d(89.999, 0), d(89.999, 180)), (d(89.999, 0), d(89.999, 0)), (N, N)]
-    below = d(45, 0) * np.array([1, 1, -1])
-    out += [(below, N), (N, below), (below, below), (d(90, 0), N), (N, d(90, 30))]
-    wi, wo = zip(*out)
-    return np.array(wi), np.array(wo)
-
-
-def extreme_param_sets(model):
-    """Every parameter at its bounds and near them, others at defaults; plus all at lower / upper."""
-    base = model.defaults()
-    sets = [base, {s.name: s.lower for s in model.params}, {s.name: s.upper for s in model.params}]
-    for s in model.params:
-        for v in (s.lower, s.upper, s.lower + 1e-6 * (s.upper - s.lower)):
-            sets.append({**base, s.name: v})
-    return sets
+# stress_directions and extreme_param_sets live in brdffit.stress (one implementation for `brdffit stress`)
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
