@@ -566,7 +566,8 @@ def _finish(spec: Spec, samples: SampleSet, d, x, steps, status, optimizer, seco
     dof = max(n_used - len(x), 1)
     if has_sigma and spec.loss in LINEAR_LOSSES and rss / dof > 10:
         warns.append(f"the fit does not explain the data within their sigmas (reduced chi-square {rss / dof:.3g}): "
-                     f"a false minimum (try --starts 16), a model that does not fit, or sigmas too small")
+                     f"a false minimum (try --starts 16), outliers (try --loss huber), a model that does not fit, "
+                     f"or sigmas too small")
     sd = np.sqrt(np.abs(np.diagonal(cov)))
     sd = np.where(col_ok, sd, np.inf)
     sd[at_bound] = np.nan

@@ -76,8 +76,12 @@ def test_optimum_on_a_bound_in_few_steps(optimizer):
     assert r.params["roughness"] == pytest.approx(0.4, rel=1e-5)
     assert "kd" in r.at_bound and r.to_json()["stderr"]["kd"] is None
     # our solvers project onto the box: a few steps.  The sine transform that optimistix needs makes the
-    # cost quadratic in u at the bound, so it approaches it linearly (measured: ~200 steps to 1e-8).
+    # cost quadratic in u at the bound, so it approaches it linearly (measured: ~200 steps to 1e-8) ...
     assert r.iterations <= (30 if optimizer in ("varpro", "lm") else 200), r.iterations
+    if optimizer.startswith("optimistix"):
+        # ... but within a few tens of steps it is as close as any measurement can tell
+        few = fitting.fit(s, "cook_torrance", optimizer=optimizer, max_steps=40)
+        assert few.params["kd"] < 1e-4 and few.params["roughness"] == pytest.approx(0.4, rel=1e-5)
 
 
 def test_multistart_finds_what_a_single_start_misses():
