@@ -183,7 +183,7 @@ def main(argv=None) -> int:
               "skip", "all")
         res = timeit({"skip": lambda: ready(lighting_pass(gs, MODEL, PARAMS, lights)),
                       "all": lambda: ready(lighting_pass(ga, MODEL, PARAMS, lights))}, R)
-        ratio(f"  ... of which the lighting pass", res, "skip", "all")
+        ratio("  ... of which the lighting pass", res, "skip", "all")
     for label, c in (("torus filling the view", cam), ("small torus (camera 9 away)", far)):
         def geo(**kw):
             return lambda: jax.block_until_ready(raster.rasterize(mesh, c, m, S, tangents=False, uv=False, **kw)[0])

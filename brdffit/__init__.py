@@ -39,8 +39,8 @@ def _enable_compilation_cache() -> None:
 
 _enable_compilation_cache()
 
+from .angles import to_dirs as spherical_to_dir  # noqa: E402
 from .errors import BrdfError  # noqa: E402
-from .geometry import spherical_to_dir  # noqa: E402
 from .models import Model, Param, get_model, list_models, sum_of  # noqa: E402
 from .params import Layout, parse_assignments  # noqa: E402
 
@@ -51,7 +51,9 @@ def __getattr__(name):
     # Heavy parts load on first use: `import brdffit` stays cheap for the CLI.
     lazy = {
         "fit": ("fitting", "fit"),
-        "FitResult": ("fitting", "FitResult"),
+        "FitResult": ("results", "FitResult"),
+        "load_fit": ("results", "load_fit"),
+        "save_fit": ("results", "save_fit"),
         "SampleSet": ("samples", "SampleSet"),
         "load_samples": ("io", "load_samples"),
         "render": ("render", "render"),
@@ -66,4 +68,5 @@ def __getattr__(name):
 
 
 __all__ = ["BrdfError", "Layout", "Model", "Param", "get_model", "list_models", "parse_assignments",
-           "spherical_to_dir", "sum_of", "fit", "FitResult", "SampleSet", "load_samples", "render", "viewer"]
+           "spherical_to_dir", "sum_of", "fit", "FitResult", "SampleSet", "load_fit", "load_samples", "render",
+           "save_fit", "viewer"]

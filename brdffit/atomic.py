@@ -3,8 +3,11 @@
 Every writer in brdffit (CSV, MERL, JSON, PNG, EXR) writes to a temporary file
 in the destination folder and renames it over the destination with
 ``os.replace``, which is atomic on POSIX and Windows when both lie on one file
-system.  On any error the temporary file is removed and the destination is
-left as it was.
+system.  On any error, Ctrl-C and (through the CLI's handler) SIGTERM, the
+temporary file is removed and the destination is left as it was.  A SIGKILL
+cannot be handled: its temporary file (hidden, named after the writing
+process) is removed by the next write to the same destination once that
+process is gone.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     writer choosing its format by extension chooses the right one.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    _remove_stale(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix)
     os.close(fd)
     tmp = Path(tmp)
     try:
@@ -39,6 +43,30 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove temporary files of ``path`` left by writers that were killed (their process is gone)."""
+    prefix = f".{path.name}."
+    try:
+        names = [n for n in os.listdir(path.parent or ".") if n.startswith(prefix) and ".tmp" in n]
+    except OSError:
+        return
+    for n in names:
+        pid = n[len(prefix):].split(".", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(path.parent, n))
 
 
 @contextlib.contextmanager

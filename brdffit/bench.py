@@ -239,7 +239,7 @@ def mcmc_bench(grid: Grid) -> list[dict]:
     lp = mcmc.logprob_benchmark(s, r, walkers=grid.walkers, repeat=20)
     mcmc.sample(s, r, walkers=grid.walkers, steps=20, progress=False)  # compile outside the timing
     post = mcmc.sample(s, r, walkers=grid.walkers, steps=grid.mcmc_steps, progress=False)
-    mc = post["mcmc"]
+    mc = post.mcmc
     tau = max((t for t in mc["autocorr_time"] if t is not None), default=math.nan)
     n_eff = grid.walkers * (mc["steps"] - mc["burn_in"]) / tau if tau > 0 else math.nan
     per_eff = mc["seconds"] / n_eff

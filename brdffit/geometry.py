@@ -63,9 +63,3 @@ def local_frame(ix, iy, iz, ox, oy, oz) -> Local:
         dot_io=dot_io,
         valid=valid,
     )
-
-
-def spherical_to_dir(theta, phi):
-    """Unit vectors (..., 3) from polar angle theta and azimuth phi (radians)."""
-    st = jnp.sin(theta)
-    return jnp.stack([st * jnp.cos(phi), st * jnp.sin(phi), jnp.cos(theta)], axis=-1)

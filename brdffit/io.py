@@ -45,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .angles import to_angles
 from .atomic import atomic_write
-from .errors import BrdfError
+from .errors import BrdfError, DataError
 from .samples import SampleSet
 
 ANGLES = ("theta_i", "phi_i", "theta_o", "phi_o")
@@ -84,6 +85,23 @@ def _is_number(cell: str) -> bool:
     return "_" not in cell  # float() takes '1_000'; numpy does not, nor do we
 
 
+#: separators a table may use, by what the header line contains first (None: runs of blanks)
+_SEPARATORS = ((",", "commas"), ("\t", "tabs"), (";", "semicolons"))
+_DECIMAL_COMMA = re.compile(r"^[+-]?\d+,\d+([eE][+-]?\d+)?$")
+#: names that say a column is a channel: value, r/g/b, X/Y/Z, luminance, wavelengths (550, 550nm, w550)
+_CHANNEL = re.compile(r"^(values?|brdf|bsdf|r|g|b|red|green|blue|x|y|z|l|lum|luminance|intensity|c\d+|"
+                      r"(lambda|wl|w)?_?\d+(\.\d+)?\s*(nm)?)$", re.I)
+
+
+def _separator(header: str) -> str | None:
+    """The header's separator: a comma, tab or semicolon, else runs of blanks (None)."""
+    return next((sep for sep, _ in _SEPARATORS if sep in header), None)
+
+
+def _cells(text: str, sep: str | None) -> list[str]:
+    return [c.strip() for c in (text.split(sep) if sep else text.split())]
+
+
 def _data_lines(body: str, first_line: int):
     """(line number, text) of the rows of ``body``: blank and comment lines skipped, ``#...`` cut."""
     for k, raw in enumerate(body.split("\n")):
@@ -92,39 +110,44 @@ def _data_lines(body: str, first_line: int):
             yield first_line + k, text
 
 
-def _load_fast(source, skiprows: int, ncols: int) -> np.ndarray | None:
+def _load_fast(source, skiprows: int, ncols: int, sep: str | None = ",") -> np.ndarray | None:
     """numpy's C parser on a whole table; None where it refuses or finds another cell count."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numpy warns of an empty table; the careful pass names it
         try:
-            arr = np.loadtxt(source, delimiter=",", comments="#", ndmin=2, dtype=np.float64, skiprows=skiprows,
+            arr = np.loadtxt(source, delimiter=sep, comments="#", ndmin=2, dtype=np.float64, skiprows=skiprows,
                              encoding="utf-8-sig")
         except (ValueError, UnicodeDecodeError):
             return None
     return arr if arr.shape[0] and arr.shape[1] == ncols else None
 
 
-def _parse_rows(name: str, body: str, first_line: int, columns: list[str], fast: bool = True) -> np.ndarray:
+def _parse_rows(name: str, body: str, first_line: int, columns: list[str], fast: bool = True,
+                sep: str | None = ",") -> np.ndarray:
     """The numbers of ``body`` as an (n, len(columns)) array, by numpy's parser where it can.
 
     Where numpy refuses (or with ``fast=False``, when it already has), a
     careful line-by-line pass names the first bad line; it also reads what
-    numpy refuses but we accept (lines of blanks).
+    numpy refuses but we accept (lines of blanks).  ``sep`` is the cell
+    separator (None: runs of blanks).
     """
     if not _CONTENT.search(body):
         raise BrdfError(f"{name}: no samples after the header (line {first_line - 1})")
-    arr = _load_fast(io.StringIO(body), 0, len(columns)) if fast else None
+    arr = _load_fast(io.StringIO(body), 0, len(columns), sep) if fast else None
     if arr is not None:
         return arr
     rows = []
     for line, text in _data_lines(body, first_line):
-        cells = [c.strip() for c in text.split(",")]
+        cells = _cells(text, sep)
         if len(cells) != len(columns):
             raise BrdfError(f"{name}, line {line}: expected {len(columns)} cells, found {len(cells)}")
         for col, cell in zip(columns, cells):
             if not cell:
                 raise BrdfError(f"{name}, line {line}, column '{col}': the cell is empty")
             if not _is_number(cell):
+                if sep == ";" and _DECIMAL_COMMA.match(cell):
+                    raise BrdfError(f"{name}, line {line}, column '{col}': '{cell}' has a decimal comma "
+                                    "(write numbers with a decimal point)")
                 raise BrdfError(f"{name}, line {line}, column '{col}': '{cell}' is not a number")
         rows.append([float(c) for c in cells])
     return np.array(rows, dtype=np.float64)
@@ -138,18 +161,25 @@ def _line_of_row(body: str, first_line: int, row: int) -> int:
     return first_line  # pragma: no cover
 
 
-def _columns(name: str, names: list[str], line: int, aliases=None):
+def _columns(name: str, names: list[str], line: int, aliases=None, channels=None):
     """Check a header: angle columns, value columns, sigma columns.
 
-    Returns (index of each of ANGLES, indices of the value columns, indices of
-    their sigma columns or None).
+    Angle and sigma names match whatever their case (``THETA_I``).  The value
+    columns are ``channels`` where given (the other columns are then ignored),
+    else every other column: one of any name, or several whose names say they
+    are channels (value, r, g, b, X, Y, Z, wavelengths such as 550nm).  A column
+    that is none of these is an error, not a channel: a stray ``temperature``
+    column must not become a colour.  Returns (index of each of ANGLES, indices
+    of the value columns, indices of their sigma columns or None, the names of
+    ignored columns).
     """
     aliases = aliases or {}
+    keys = [aliases.get(c.lower(), c.lower()) for c in names]
     seen = {}
     for k, col in enumerate(names):
         if not col:
             raise BrdfError(f"{name}, line {line}: column {k + 1} has no name")
-        key = aliases.get(col, col)
+        key = keys[k] if keys[k] in ANGLES or keys[k].startswith("sigma") else col
         if key in seen:
             raise BrdfError(f"{name}, line {line}: column '{col}' appears twice (columns {seen[key] + 1} and {k + 1})")
         seen[key] = k
@@ -157,27 +187,51 @@ def _columns(name: str, names: list[str], line: int, aliases=None):
     for a in ANGLES:
         if a not in seen:
             raise BrdfError(f"{name}: column '{shown.get(a, a)}' is missing (line {line} has: {', '.join(names)})")
-    values = [k for k, c in enumerate(names) if aliases.get(c, c) not in ANGLES and not c.startswith("sigma")]
+    candidates = [k for k, key in enumerate(keys) if key not in ANGLES and not key.startswith("sigma")]
+    ignored: list[str] = []
+    if channels is not None:
+        want = [channels] if isinstance(channels, str) else list(channels)
+        values = []
+        for c in want:
+            hit = [k for k in candidates if names[k] == c] or [k for k in candidates if names[k].lower() == c.lower()]
+            if len(hit) != 1:
+                raise BrdfError(f"{name}, line {line}: no value column '{c}' (the columns that can be values: "
+                                f"{', '.join(names[k] for k in candidates) or 'none'})")
+            values.append(hit[0])
+        ignored = [names[k] for k in candidates if k not in values]
+    else:
+        values = candidates
+        odd = [names[k] for k in candidates if not _CHANNEL.match(names[k])]
+        if len(candidates) > 1 and odd:
+            raise BrdfError(_braces(f"{name}, line {line}: column '{odd[0]}' is neither an angle, a sigma nor a "
+                                    "channel name (value, r, g, b, X, Y, Z, wavelengths such as 550nm)")
+                            + ": choose the value columns with {option}", "channels=[...]")
     if not values:
         raise BrdfError(f"{name}, line {line}: no value column (expected 'value', or channel names such as r, g, b)")
     value_names = [names[k] for k in values]
-    sigmas = {c: k for k, c in enumerate(names) if c.startswith("sigma")}
+    low = {v.lower(): v for v in value_names}
+    sigmas = {}
+    for k, key in enumerate(keys):
+        if key.startswith("sigma"):
+            suffix = key[len("sigma_"):] if key.startswith("sigma_") else None
+            if key != "sigma" and suffix not in low:
+                if channels is not None and any(suffix == c.lower() for c in ignored):
+                    continue  # the sigma of an ignored column
+                raise BrdfError(f"{name}, line {line}: column '{names[k]}' is the sigma of no value column "
+                                f"(value columns: {', '.join(value_names)})")
+            sigmas["sigma" if key == "sigma" else low[suffix]] = k
     if not sigmas:
-        return [seen[a] for a in ANGLES], values, None
+        return [seen[a] for a in ANGLES], values, None, ignored
     if "sigma" in sigmas:
-        other = sorted(set(sigmas) - {"sigma"})
-        if other:
-            raise BrdfError(f"{name}, line {line}: columns 'sigma' and '{other[0]}' are both given (use one form)")
-        return [seen[a] for a in ANGLES], values, [sigmas["sigma"]] * len(values)
-    for c in sigmas:
-        if not c.startswith("sigma_") or c[len("sigma_"):] not in value_names:
-            raise BrdfError(f"{name}, line {line}: column '{c}' is the sigma of no value column "
-                            f"(value columns: {', '.join(value_names)})")
+        if len(sigmas) > 1:
+            other = next(names[k] for c, k in sigmas.items() if c != "sigma")
+            raise BrdfError(f"{name}, line {line}: columns 'sigma' and '{other}' are both given (use one form)")
+        return [seen[a] for a in ANGLES], values, [sigmas["sigma"]] * len(values), ignored
     for v in value_names:
-        if f"sigma_{v}" not in sigmas:
+        if v not in sigmas:
             raise BrdfError(f"{name}: column 'sigma_{v}' is missing (line {line} gives sigma for some channels: "
                             "give it for every channel, or one column 'sigma')")
-    return [seen[a] for a in ANGLES], values, [sigmas[f"sigma_{v}"] for v in value_names]
+    return [seen[a] for a in ANGLES], values, [sigmas[v] for v in value_names], ignored
 
 
 def _to_samples(name, fmt, names, arr, line_of, radians, angle_idx, value_idx, sigma_idx, provenance) -> SampleSet:
@@ -200,8 +254,11 @@ def _to_samples(name, fmt, names, arr, line_of, radians, angle_idx, value_idx, s
             raise BrdfError(f"{where(row, col)}: theta {t[row]:g} is negative (theta lies in {shown})")
         row = _first(t > half_turn)
         if row is not None:
-            hint = " (the file looks like degrees: read it without --radians)" if radians else ""
-            raise BrdfError(f"{where(row, col)}: theta {t[row]:g} is out of range (theta lies in {shown}){hint}")
+            text = f"{where(row, col)}: theta {t[row]:g} is out of range (theta lies in {shown})"
+            if radians:
+                raise DataError(_braces(text) + " (the file looks like degrees: read it with {option})",
+                                "radians=False")
+            raise DataError(text)
     for col in phis:
         p = arr[:, col]
         row = _first(np.abs(p) > full_turn)
@@ -213,8 +270,9 @@ def _to_samples(name, fmt, names, arr, line_of, radians, angle_idx, value_idx, s
         pmax = max(float(np.abs(arr[:, c]).max()) for c in phis)
         if 0 < tmax <= math.pi / 2 + 1e-6 and pmax <= 2 * math.pi + 1e-6:
             col = max(thetas, key=lambda c: arr[:, c].max())
-            raise BrdfError(f"{name}, column '{names[col]}': every theta is at most {tmax:.4g} and every phi at most "
-                            f"{pmax:.4g}: the angles look like radians (read with --radians, radians=True)")
+            raise DataError(_braces(f"{name}, column '{names[col]}': every theta is at most {tmax:.4g} and every phi "
+                                    f"at most {pmax:.4g}: the angles look like radians") + " (read them with {option})",
+                            "radians=True")
     for col in thetas:
         t = arr[:, col]
         row = _first(t > horizon * (1 + 1e-8))  # a hair over, from rounding, is the horizon
@@ -237,6 +295,11 @@ def _to_samples(name, fmt, names, arr, line_of, radians, angle_idx, value_idx, s
                                              **provenance})
 
 
+def _braces(text: str) -> str:
+    """``text`` safe to use as a message template (its own braces doubled)."""
+    return text.replace("{", "{{").replace("}", "}}")
+
+
 def _first(mask) -> int | None:
     idx = np.flatnonzero(mask)
     return int(idx[0]) if idx.size else None
@@ -250,8 +313,14 @@ def _warn_negative(name, values):
 
 
 # --- CSV ---------------------------------------------------------------------
-def read_csv(path, radians: bool = False) -> SampleSet:
+def read_csv(path, radians: bool = False, channels=None) -> SampleSet:
     """Read a CSV sample file (see the module docstring for the format).
+
+    Cells are separated by commas, or, as the header shows, tabs, semicolons
+    or runs of blanks; column names of angles and sigmas match in any case.
+    ``channels`` names the value columns to read (the others are ignored and
+    listed in ``provenance["ignored_columns"]``); without it every other column
+    is a value, and a column whose name is not a channel's is an error.
 
     Raises :class:`BrdfError` naming the file and line or column for: an empty
     file, a missing or duplicated column, a row with the wrong number of cells,
@@ -261,21 +330,29 @@ def read_csv(path, radians: bool = False) -> SampleSet:
     """
     name = os.fspath(path)
     header, line = _csv_header(path, name)
-    names = [c.strip().strip('"').strip() for c in header.split(",")]
+    sep = _separator(header)
+    names = [c.strip('"').strip() for c in _cells(header, sep)]
     if all(_is_number(c) for c in names):
         raise BrdfError(f"{name}, line {line}: the first row holds numbers, not column names "
                         f"(expected a header such as {', '.join(ANGLES)}, value)")
-    angle_idx, value_idx, sigma_idx = _columns(name, names, line)
+    if sep is None and len(names) == 1 and ";" not in header:
+        raise BrdfError(f"{name}, line {line}: one column '{names[0]}' only: cells are separated by commas, tabs, "
+                        "semicolons or blanks")
+    angle_idx, value_idx, sigma_idx, ignored = _columns(name, names, line, channels=channels)
+
     @functools.cache
     def body() -> str:  # the text after the header, read only for the careful pass and for messages
         parts = _read_text(path).split("\n", line)
         return parts[line] if len(parts) > line else ""
 
-    arr = _load_fast(path, line, len(names))  # the whole file at C speed, no copy of its text
+    arr = _load_fast(path, line, len(names), sep)  # the whole file at C speed, no copy of its text
     if arr is None:
-        arr = _parse_rows(name, body(), line + 1, names, fast=False)
+        arr = _parse_rows(name, body(), line + 1, names, fast=False, sep=sep)
+    prov = {"separator": dict(_SEPARATORS).get(sep, "blanks")}
+    if ignored:
+        prov["ignored_columns"] = ignored
     return _to_samples(name, "csv", names, arr, lambda r: _line_of_row(body(), line + 1, r), radians,
-                       angle_idx, value_idx, sigma_idx, {})
+                       angle_idx, value_idx, sigma_idx, prov)
 
 
 def _csv_header(path, name) -> tuple[str, int]:
@@ -291,11 +368,6 @@ def _csv_header(path, name) -> tuple[str, int]:
             if text and not text.startswith("#"):
                 return text, k
     raise BrdfError(f"{name}: the file is empty" if blank else f"{name}: no header row (the file has only comments)")
-
-
-def _dir_angles(w) -> tuple[np.ndarray, np.ndarray]:
-    """theta, phi in radians; theta from atan2, accurate near the normal too."""
-    return np.arctan2(np.hypot(w[:, 0], w[:, 1]), w[:, 2]), np.arctan2(w[:, 1], w[:, 0])
 
 
 def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 9, comments=()) -> int:
@@ -314,8 +386,8 @@ def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 
         raise BrdfError(f"write_csv: digits = {digits}: a whole number in [1, 17]")
     keep = samples.mask.all(axis=1)
     s = samples if keep.all() else samples.subset(keep)
-    ti, pi_ = _dir_angles(s.wi)
-    to, po = _dir_angles(s.wo)
+    ti, pi_ = to_angles(s.wi)
+    to, po = to_angles(s.wo)
     cols = [ti, pi_, to, po]
     if not radians:
         cols = [np.degrees(c) for c in cols]
@@ -341,14 +413,14 @@ def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 
 _ASTM_ALIASES = {"theta_s": "theta_o", "phi_s": "phi_o"}
 
 
-def read_astm(path, radians: bool = True) -> SampleSet:
+def read_astm(path, radians: bool = True, channels=None) -> SampleSet:
     """Read an ASTM E1392 text file (the Cornell gonioreflectometer format).
 
     Header lines ``KEYWORD value`` up to the line ``VARS theta_i,phi_i,
     theta_s,phi_s,<channels...>``; ``NUM_POINTS`` is checked against the rows.
     Channel names are the VARS names (``R,G,B``, ``X,Y,Z``, ``450nm``...).
     The header keywords go to ``provenance["header"]``.  Rows are validated as
-    CSV rows are; angles are in radians unless ``radians=False``.
+    CSV rows are, separated by commas or blanks; angles are in radians unless ``radians=False``.
     """
     name = os.fspath(path)
     text = _read_text(path)
@@ -363,7 +435,7 @@ def read_astm(path, radians: bool = True) -> SampleSet:
         if key == "VARS":
             vars_at = k
             break
-        if _is_number(s.split(",")[0]):
+        if _is_number(re.split(r"[,\s]+", s)[0]):
             raise BrdfError(f"{name}, line {k + 1}: a data row before the VARS line (ASTM E1392 names the "
                             "columns first, as 'VARS theta_i,phi_i,theta_s,phi_s,...')")
         if key == "NUM_POINTS":
@@ -376,9 +448,10 @@ def read_astm(path, radians: bool = True) -> SampleSet:
                         "'VARS theta_i,phi_i,theta_s,phi_s,...')")
     line = vars_at + 1
     names = [c.strip() for c in re.split(r"[,\s]+", lines[vars_at].strip()[4:].strip())]
-    angle_idx, value_idx, sigma_idx = _columns(name, names, line, _ASTM_ALIASES)
+    angle_idx, value_idx, sigma_idx, _ = _columns(name, names, line, _ASTM_ALIASES, channels)
     body = "\n".join(lines[vars_at + 1:])
-    arr = _parse_rows(name, body, line + 1, names)
+    first_row = next((t for _, t in _data_lines(body, line + 1)), "")
+    arr = _parse_rows(name, body, line + 1, names, sep="," if "," in first_row else None)
     if num_points is not None and num_points != len(arr):
         raise BrdfError(f"{name}: NUM_POINTS says {num_points} but {len(arr)} data rows follow "
                         f"the VARS line (line {line})")
@@ -394,6 +467,8 @@ MERL_SIZE = 90 * 90 * 180
 MERL_SCALE = np.array([1.0 / 1500.0, 1.15 / 1500.0, 1.66 / 1500.0])
 MERL_BYTES = 12 + 3 * MERL_SIZE * 8
 MERL_CHANNELS = ("r", "g", "b")
+#: bin indices are rounded up by this much of a bin before flooring (see merl_bins)
+EDGE = 1e-9
 
 
 def half_diff(wi, wo):
@@ -443,9 +518,11 @@ def merl_bins(theta_h, theta_d, phi_d):
     phi_d is taken over [0, pi), adding pi when negative.  Indices are clamped.
     """
     theta_h, theta_d, phi_d = (np.asarray(a, np.float64) for a in (theta_h, theta_d, phi_d))
-    i = np.sqrt(np.maximum(theta_h, 0.0) / (math.pi / 2.0) * 90 * 90).astype(np.int64)
-    j = (theta_d / (math.pi * 0.5) * 90).astype(np.int64)
-    k = (np.where(phi_d < 0.0, phi_d + math.pi, phi_d) / math.pi * 360 / 2).astype(np.int64)
+    # + EDGE: a position on a bin's lower edge (the "edge" convention) computes a hair below the whole
+    # number in floating point, and must fall in its own bin, not the one below
+    i = np.floor(np.sqrt(np.maximum(theta_h, 0.0) / (math.pi / 2.0) * 90 * 90) + EDGE).astype(np.int64)
+    j = np.floor(theta_d / (math.pi * 0.5) * 90 + EDGE).astype(np.int64)
+    k = np.floor(np.where(phi_d < 0.0, phi_d + math.pi, phi_d) / math.pi * 360 / 2 + EDGE).astype(np.int64)
     return np.clip(i, 0, 89), np.clip(j, 0, 89), np.clip(k, 0, 179)
 
 
@@ -617,42 +694,19 @@ def write_merl(path, data) -> None:
 FORMATS = {".csv": "csv", ".binary": "merl", ".astm": "astm", ".txt": "astm"}
 
 
-def load_samples(path, radians: bool | None = None, positions: str = "centre") -> SampleSet:
+def load_samples(path, radians: bool | None = None, positions: str = "centre", channels=None) -> SampleSet:
     """Read a sample file, choosing the reader by extension (.csv, .binary, .astm or .txt).
 
     ``radians`` says the angles of a text file are in radians (default: no for
-    CSV, yes for ASTM); ``positions`` is the MERL bin position, "centre" or "edge".
+    CSV, yes for ASTM); ``positions`` is the MERL bin position, "centre" or
+    "edge"; ``channels`` names the value columns of a CSV or ASTM file to read.
     """
     fmt = FORMATS.get(Path(path).suffix.lower())
     if fmt == "csv":
-        return read_csv(path, radians=bool(radians))
+        return read_csv(path, radians=bool(radians), channels=channels)
     if fmt == "merl":
         return read_merl(path, positions=positions)
     if fmt == "astm":
-        return read_astm(path, radians=True if radians is None else radians)
+        return read_astm(path, radians=True if radians is None else radians, channels=channels)
     raise BrdfError(f"{os.fspath(path)}: unknown sample format '{Path(path).suffix}' "
                     f"(known: {', '.join(FORMATS)})")
-
-
-def check_enough_samples(samples: SampleSet, model, n_params: int | None = None) -> int:
-    """Raise unless the fitted (unmasked) values outnumber the parameters; return their count.
-
-    ``n_params`` defaults to the size of the model's flat parameter vector for
-    the samples' channels.  One value more than the parameters is the least
-    that leaves a residual degree of freedom for an uncertainty estimate.
-    """
-    if n_params is None or not isinstance(model, str):
-        from .models import get_model  # JAX: only where a model object is needed
-        from .params import Layout
-
-        model = get_model(model)
-        n_params = Layout(model, samples.n_channels).size if n_params is None else n_params
-    model_name = model if isinstance(model, str) else model.name
-    n_obs = int(np.count_nonzero(samples.mask))
-    if n_obs <= n_params:
-        src = samples.provenance.get("file", "samples")
-        masked = samples.mask.size - n_obs
-        detail = f"{samples.n} samples x {samples.n_channels} channels" + (f", {masked} masked" if masked else "")
-        raise BrdfError(f"{src}: {n_obs} values ({detail}) are too few for the {n_params} parameters of "
-                        f"'{model_name}' (need at least {n_params + 1})")
-    return n_obs

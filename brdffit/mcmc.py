@@ -17,8 +17,9 @@ data; without one, the fit's residual scale ``s0 = sqrt(RSS / (n - p))``):
     ``log L = -(nu + 1)/2 sum log(1 + (r / s)^2 / nu) - n log s``
 
 with ``s = s0`` or, with ``noise_scale=True``, ``s = s0 exp(log_s)`` where
-``log_s`` is sampled too (uniform in [-7, 7]): an unknown common factor on the
-stated sigmas.  Priors are uniform within each parameter's bounds, or
+``log_s`` is sampled too (uniform in [-7, 7]; the chain's column
+``log_noise_scale``, summarised as ``noise_scale`` = s / s0): an unknown common
+factor on the stated sigmas.  Priors are uniform within each parameter's bounds, or
 log-uniform (density 1/x) on request; a log-uniform parameter whose lower
 bound is 0 is bounded below by ``1e-8 x`` its upper bound.
 """
@@ -27,16 +28,17 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import BrdfError
+from .errors import BrdfError, OptionError
+from .fitting.problem import Spec, predict, prepare_data, residuals
 from .models import Model, get_model
 from .params import Layout
+from .results import Chain, Posterior
 
 LIKELIHOODS = {"gaussian": "Gaussian with the data's sigma", "student": "Student-t, nu = 4 (outliers)"}
 PRIORS = ("uniform", "loguniform")
@@ -44,6 +46,8 @@ NU = 4.0
 LOG_S_MAX = 7.0
 QUANTILES = (2.5, 16.0, 50.0, 84.0, 97.5)
 NOISE = "noise_scale"
+#: the chain's column of the noise scale holds its logarithm
+LOG_NOISE = "log_noise_scale"
 
 
 # --- options (checked once, at the edge) -------------------------------------------------------
@@ -65,25 +69,29 @@ def parse_priors(items) -> dict:
 def _check_walkers(walkers, n_dim, what):
     if walkers is None:
         return
-    if walkers <= 0:
-        raise BrdfError(f"--walkers must be positive, not {walkers}")
+    if isinstance(walkers, bool) or not isinstance(walkers, (int, np.integer)) or walkers <= 0:
+        raise OptionError("walkers", f"{{option}} must be positive (a whole number), not {walkers!r}")
     if walkers < 2 * n_dim:
-        raise BrdfError(f"--walkers {walkers} is too few for {n_dim} parameters{what}: "
-                        f"the ensemble sampler needs at least {2 * n_dim}")
+        raise OptionError("walkers", f"{{option}} {walkers} is too few for {n_dim} parameters{what}: the ensemble "
+                                     f"sampler needs at least {2 * n_dim}")
 
 
-def check_options(walkers, steps, model, likelihood="gaussian", priors=()) -> None:
+def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_channels: int = 1,
+                  noise_scale: bool = False) -> None:
     """Validate MCMC options before any work; raises :class:`BrdfError` with one-line messages.
 
-    The walker count is checked against the parameters of one channel here
-    (the channel count is not known yet) and again in :func:`sample`.
+    The walkers are counted against the parameters sampled: those of the
+    model for ``n_channels`` channels, plus the noise scale when it is sampled.
+    ``steps`` None means: until the chain is 50 autocorrelation times long.
     """
     model = get_model(model)
-    _check_walkers(walkers, Layout(model, 1).size, " (one channel)")
-    if steps is None or steps <= 0:
-        raise BrdfError(f"--steps must be positive, not {steps}")
+    n_dim = Layout(model, n_channels).size + bool(noise_scale)
+    _check_walkers(walkers, n_dim, f" ({n_channels} channel{'s' if n_channels > 1 else ''}"
+                                   f"{', noise scale' if noise_scale else ''})")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps <= 0):
+        raise OptionError("steps", f"{{option}} must be positive (a whole number), not {steps!r}")
     if likelihood not in LIKELIHOODS:
-        raise BrdfError(f"unknown likelihood '{likelihood}' (known: {', '.join(LIKELIHOODS)})")
+        raise OptionError("likelihood", f"unknown likelihood '{likelihood}' (known: {', '.join(LIKELIHOODS)})")
     pri = priors if isinstance(priors, dict) else parse_priors(priors)
     names = [s.name for s in model.params]
     for name, kind in pri.items():
@@ -100,10 +108,8 @@ def default_walkers(n_dim: int) -> int:
 
 
 # --- the log-probability ----------------------------------------------------------------------------
-def _spec(model: Model, n_channels: int):
-    from .fitting import Spec
-
-    return Spec(model, n_channels, "wls", 1.0)
+def _spec(model: Model, n_channels: int) -> Spec:
+    return Spec(model, n_channels, "wls")
 
 
 def _bounds(layout: Layout, kinds: tuple):
@@ -116,8 +122,6 @@ def _bounds(layout: Layout, kinds: tuple):
 @functools.lru_cache(maxsize=None)
 def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
     """Jitted ``(thetas (W, D), data, s0, n_used) -> log p (W,)``; cached per spec and options."""
-    from .fitting import residuals
-
     layout = spec.layout
     p = layout.size
     lo, hi, log = _bounds(layout, kinds)
@@ -148,8 +152,6 @@ def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
 
 @functools.lru_cache(maxsize=None)
 def _predict_fn(spec):
-    from .fitting import predict
-
     return jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None)))
 
 
@@ -157,8 +159,6 @@ class _Problem:
     """The data and the compiled log-probability of one posterior."""
 
     def __init__(self, samples, fit_result, noise_scale, likelihood, priors):
-        from .fitting import prepare_data, residuals
-
         model = get_model(fit_result.model)
         self.spec = _spec(model, samples.n_channels)
         self.layout = self.spec.layout
@@ -182,7 +182,7 @@ class _Problem:
             r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
             self.s0 = float(math.sqrt(max(r @ r, 1e-300) / max(self.n_used - self.layout.size, 1)))
         self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
-        self.labels = self.layout.labels + ((NOISE,) if noise_scale else ())
+        self.labels = self.layout.labels + ((LOG_NOISE,) if noise_scale else ())
         self.n_dim = len(self.labels)
         self.stderr = np.sqrt(np.abs(np.diagonal(np.asarray(fit_result.cov, float))))  # nan at a bound
 
@@ -239,77 +239,100 @@ def _diagnostics(sampler, steps):
     return tau, burn, thin, long_enough, msg
 
 
-def sample(samples, fit_result, walkers=None, steps=2000, seed=0, noise_scale=False, likelihood="gaussian",
-           priors=None, progress=True, chain_path=None) -> dict:
-    """Sample the posterior about ``fit_result``'s optimum; returns a JSON-ready dict.
+#: with steps=None: check the chain every CHECK_EVERY steps, stop at 50 autocorrelation times (and a tau
+#: estimate that changed less than 1%, emcee's own recipe), or at MAX_STEPS
+CHECK_EVERY, MAX_STEPS = 500, 20000
 
-    Keys: ``posterior`` ({param: {mean, std, q2.5, q16, q50, q84, q97.5}}, lists per
-    channel for colour parameters), ``mcmc`` (walkers, steps, burn_in, thin,
-    acceptance_fraction, autocorr_time, long_enough, message) and, when
-    ``chain_path`` is given, ``chain`` (the path of the saved ``.npz``: the full chain
-    (steps, walkers, dim), the burnt-in thinned ``flat`` chain, ``log_prob``, ``labels``).
+
+class _Interrupt:
+    """SIGINT as a flag while emcee runs: its wrapper of the log-probability would print the parameters and a
+    traceback if the exception were raised inside it; the loop raises KeyboardInterrupt between steps instead."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.hit, self.old = False, None
+        if threading.current_thread() is threading.main_thread():
+            self.old = signal.signal(signal.SIGINT, self._flag)
+        return self
+
+    def _flag(self, *_):
+        self.hit = True
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
+def _run(sampler, p0, steps, progress):
+    """Run the sampler ``steps`` steps, or with None until the chain is long enough (see CHECK_EVERY)."""
+    import emcee
+
+    limit = MAX_STEPS if steps is None else steps
+    old_tau = np.inf
+    with _Interrupt() as stop:
+        for _ in sampler.sample(p0, iterations=limit, progress=progress):
+            if stop.hit:
+                raise KeyboardInterrupt
+            it = sampler.iteration
+            if steps is None and it % CHECK_EVERY == 0:
+                tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
+                if np.all(np.isfinite(tau)) and it >= 50 * tau.max() and np.all(np.abs(old_tau - tau) < 0.01 * tau):
+                    break
+                old_tau = tau
+    return sampler.iteration
+
+
+def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=False, likelihood="gaussian",
+           priors=None, progress=True, max_memory=None) -> Posterior:
+    """Sample the posterior about ``fit_result``'s optimum; returns a :class:`~brdffit.results.Posterior`.
+
+    ``steps`` None (the default) runs until the chain is 50 autocorrelation
+    times long (checked every 500 steps; at most 20,000).  Its ``summary`` is
+    {param: {mean, std, q2.5, q16, q50, q84, q97.5}} (lists per channel for
+    colour parameters), ``mcmc`` the diagnostics (walkers, steps, burn_in, thin,
+    acceptance_fraction, autocorr_time, long_enough, message), ``chain`` the
+    :class:`~brdffit.results.Chain` (written beside the fit file by
+    :func:`~brdffit.results.save_fit`).
     """
     import emcee
 
+    from .fitting.problem import bucket
+    from .resources import check, fit_bytes
+
     model = get_model(fit_result.model)
     priors = parse_priors(priors) if not isinstance(priors, dict) else priors
-    check_options(walkers, steps, model, likelihood, priors)
+    check_options(walkers, steps, model, likelihood, priors, samples.n_channels, noise_scale)
     prob = _Problem(samples, fit_result, noise_scale, likelihood, priors)
-    _check_walkers(walkers, prob.n_dim, f" ({samples.n_channels} channels{', noise scale' if noise_scale else ''})")
     walkers = walkers or default_walkers(prob.n_dim)
+    check(fit_bytes(bucket(samples.n) * samples.n_channels, 1, walkers) + 8 * walkers * prob.n_dim *
+          (MAX_STEPS if steps is None else steps) * 2, f"MCMC with {walkers} walkers on {samples.n:,} samples",
+          "walkers", max_memory)
     rng = np.random.default_rng(seed)
     p0 = prob.initial_ball(walkers, rng)
     sampler = emcee.EnsembleSampler(walkers, prob.n_dim, prob, vectorize=True)
     sampler.random_state = np.random.RandomState(seed).get_state()
     t0 = time.perf_counter()
-    sampler.run_mcmc(p0, steps, progress=progress)
+    steps = _run(sampler, p0, steps, progress)
     seconds = time.perf_counter() - t0
     tau, burn, thin, long_enough, msg = _diagnostics(sampler, steps)
-    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
-    out = {
-        "posterior": _summary(prob.layout, flat, noise_scale),
-        "mcmc": {"walkers": int(walkers), "steps": int(steps), "burn_in": int(burn), "thin": int(thin),
-                 "acceptance_fraction": float(np.mean(sampler.acceptance_fraction)),
-                 "autocorr_time": [float(t) if np.isfinite(t) else None for t in tau],
-                 "long_enough": long_enough, "message": msg, "likelihood": likelihood,
-                 "noise_scale": bool(noise_scale), "priors": dict(priors), "labels": list(prob.labels),
-                 "seed": int(seed), "seconds": seconds},
-    }
-    if chain_path:
-        from .atomic import atomic_path
-
-        with atomic_path(chain_path) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, chain=sampler.get_chain(), flat=flat, log_prob=sampler.get_log_prob(),
-                         labels=np.array(prob.labels), x_fit=prob.x_fit, burn_in=burn, thin=thin)
-        out["chain"] = os.path.abspath(chain_path)
-    return out
-
-
-def print_summary(post: dict) -> None:
-    """A short table of the posterior to stdout."""
-    rows = []
-    for name, st in post["posterior"].items():
-        vals = {k: np.atleast_1d(v) for k, v in st.items()}
-        for c in range(len(vals["mean"])):
-            lab = name if len(vals["mean"]) == 1 else f"{name}[{c}]"
-            rows.append((lab, *(float(vals[k][c]) for k in ("mean", "std", "q2.5", "q50", "q97.5"))))
-    width = max([len(r[0]) for r in rows] + [9])
-    print(f"posterior (MCMC)\n  {'parameter':<{width}} {'mean':>11} {'std':>10} {'2.5%':>11} {'median':>11} "
-          f"{'97.5%':>11}")
-    for r in rows:
-        print(f"  {r[0]:<{width}} {r[1]:>11.5g} {r[2]:>10.3g} {r[3]:>11.5g} {r[4]:>11.5g} {r[5]:>11.5g}")
-    m = post["mcmc"]
-    print(f"  walkers {m['walkers']}   steps {m['steps']}   burn-in {m['burn_in']}   thin {m['thin']}   "
-          f"acceptance {m['acceptance_fraction']:.2f}")
-    print(f"  {m['message']}")
+    chain = Chain(sampler.get_chain(), sampler.get_log_prob(), prob.labels, prob.x_fit, burn, thin)
+    mcmc = {"walkers": int(walkers), "steps": int(steps), "burn_in": int(burn), "thin": int(thin),
+            "acceptance_fraction": float(np.mean(sampler.acceptance_fraction)),
+            "autocorr_time": [float(t) if np.isfinite(t) else None for t in tau],
+            "long_enough": long_enough, "message": msg, "likelihood": likelihood,
+            "noise_scale": bool(noise_scale), "priors": dict(priors), "labels": list(prob.labels),
+            "seed": int(seed), "seconds": seconds}
+    return Posterior(_summary(prob.layout, chain.flat, noise_scale), mcmc, chain)
 
 
 # --- posterior predictions and speed ---------------------------------------------------------------
 def predict_draws(model, thetas, samples):
     """Model values (K, N, C) at ``samples``' directions for K parameter vectors (noise column ignored)."""
-    from .fitting import prepare_data
-
     spec = _spec(get_model(model), samples.n_channels)
     d = {k: jnp.asarray(v) for k, v in prepare_data(samples, "wls").items()}
     thetas = np.asarray(thetas, float)[:, : spec.layout.size]
@@ -343,5 +366,5 @@ def logprob_benchmark(samples, fit_result, walkers=32, repeat=20) -> dict:
             "device": str(jax.devices()[0])}
 
 
-__all__ = ["LIKELIHOODS", "PRIORS", "check_options", "logprob_benchmark", "parse_priors", "predict_draws",
-           "print_summary", "sample"]
+__all__ = ["LIKELIHOODS", "LOG_NOISE", "NOISE", "PRIORS", "check_options", "logprob_benchmark", "parse_priors",
+           "predict_draws", "sample"]

@@ -27,9 +27,20 @@ from .safe import safe_div, safe_exp_neg, safe_pow
 INV_PI = 1.0 / math.pi
 
 
+#: What a parameter means, declared with it (as Mitsuba declares parameter flags): the G-buffer's texture
+#: maps, the fitter's initial guess and the exporters read the role, never the parameter's name.
+ROLES = {
+    "diffuse": "diffuse reflectance (an albedo map scales it)",
+    "specular": "specular reflectance or peak (a specular map scales it)",
+    "ior": "complex index of refraction (eta or k)",
+    "roughness": "roughness or slope width (a roughness map scales it)",
+    "exponent": "lobe exponent (sharpness: the inverse of a roughness)",
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class Param:
-    """Specification of one model parameter."""
+    """Specification of one model parameter: bounds, default, unit and its declared flags."""
 
     name: str
     lower: float
@@ -38,10 +49,32 @@ class Param:
     per_channel: bool = False
     unit: str = ""
     doc: str = ""
-    #: a diffuse coefficient of a combined model, dropped from all but the first lobe of a sum
-    diffuse: bool = False
+    #: what the parameter means (a key of ROLES)
+    role: str = ""
+    #: f is affine in this parameter (jointly with the model's other affine ones): variable projection
+    #: solves it exactly instead of iterating on it
+    affine: bool = False
+    #: an additive kd/pi term of a lobe: a sum of lobes keeps it in its first lobe only
+    kd_term: bool = False
     #: spans decades: fitted and sampled in log space where a transform is chosen
     log_scale: bool = False
+
+    def __post_init__(self):
+        if self.role and self.role not in ROLES:
+            raise ValueError(f"parameter '{self.name}': unknown role '{self.role}' (known: {', '.join(ROLES)})")
+
+
+@dataclasses.dataclass(frozen=True)
+class Surrogate:
+    """An easier model with the same lobe, fitted first, and the map from its optimum to starts of this one.
+
+    The surrogate's colour parameters are affine (variable projection solves
+    them exactly, so its fit is robust); ``starts`` maps its parameters (a dict,
+    colour parameters of shape (C,)) to a few parameter dicts of this model.
+    """
+
+    model: "Model"
+    starts: Callable[[Mapping[str, np.ndarray]], list[dict]] = dataclasses.field(repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,12 +89,16 @@ class Model:
     reciprocal: bool = True
     energy_conserving: bool = True
     anisotropic: bool = False
-    #: f is affine in every colour parameter (lets the fitter solve them exactly: variable projection)
-    linear_colour: bool = True
+    #: fitted first where this model's own colour parameters are not all affine (a conductor's eta, k)
+    surrogate: Surrogate | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def param_names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.params)
+
+    def with_role(self, role: str) -> tuple[Param, ...]:
+        """The parameters declared with ``role``."""
+        return tuple(p for p in self.params if p.role == role)
 
     def spec(self, name: str) -> Param:
         for p in self.params:
@@ -100,10 +137,17 @@ class Model:
 
 
 _REGISTRY: dict[str, Model] = {}
+#: built-in models that are not listed: the surrogates the fitter uses (names contain "~")
+_HIDDEN: dict[str, Model] = {}
 
 
 def _register(model: Model) -> Model:
     _REGISTRY[model.name] = model
+    return model
+
+
+def _hidden(model: Model) -> Model:
+    _HIDDEN[model.name] = model
     return model
 
 
@@ -117,18 +161,20 @@ def model(name, params, citation, **flags):
 
 
 # --- parameter specs shared by several models --------------------------------
-def _albedo(name="albedo", doc="diffuse reflectance", diffuse=False):
-    return Param(name, 0.0, 1.0, 0.5, per_channel=True, doc=doc, diffuse=diffuse)
+def _albedo(name="albedo", doc="diffuse reflectance", kd_term=False):
+    return Param(name, 0.0, 1.0, 0.5, per_channel=True, doc=doc, role="diffuse", affine=True, kd_term=kd_term)
 
 
-KD = _albedo("kd", "diffuse reflectance (the lobe kd/pi)", diffuse=True)
-KS_UNIT = Param("ks", 0.0, 1.0, 0.2, per_channel=True, doc="specular reflectance")
-F0 = Param("f0", 0.0, 1.0, 0.04, per_channel=True, doc="Fresnel reflectance at normal incidence")
-EXPONENT = Param("exponent", 0.0, 1e4, 32.0, unit="1", doc="lobe exponent (sharpness)", log_scale=True)
+KD = _albedo("kd", "diffuse reflectance (the lobe kd/pi)", kd_term=True)
+KS_UNIT = Param("ks", 0.0, 1.0, 0.2, per_channel=True, doc="specular reflectance", role="specular", affine=True)
+F0 = Param("f0", 0.0, 1.0, 0.04, per_channel=True, doc="Fresnel reflectance at normal incidence", role="specular",
+           affine=True)
+EXPONENT = Param("exponent", 0.0, 1e4, 32.0, unit="1", doc="lobe exponent (sharpness)", role="exponent",
+                 log_scale=True)
 
 
 def _alpha(name, default=0.3, doc="microfacet roughness (slope RMS)"):
-    return Param(name, 1e-4, 1.0, default, doc=doc, log_scale=True)
+    return Param(name, 1e-4, 1.0, default, doc=doc, role="roughness", log_scale=True)
 
 
 # --- diffuse -----------------------------------------------------------------
@@ -140,7 +186,8 @@ def lambert(p, g):
 
 @model(
     "oren_nayar",
-    [_albedo(), Param("sigma", 0.0, math.pi / 2, 0.3, unit="rad", doc="std. dev. of facet slope angle")],
+    [_albedo(), Param("sigma", 0.0, math.pi / 2, 0.3, unit="rad", doc="std. dev. of facet slope angle",
+                      role="roughness")],
     "Oren and Nayar 1994, 'Generalization of Lambert's reflectance model', SIGGRAPH, eq. 30 (qualitative model)",
     energy_conserving=False,
 )
@@ -162,7 +209,7 @@ def oren_nayar(p, g):
 
 @model(
     "oren_nayar_fujii",
-    [_albedo(), Param("sigma", 0.0, 1.0, 0.3, doc="roughness in [0, 1]")],
+    [_albedo(), Param("sigma", 0.0, 1.0, 0.3, doc="roughness in [0, 1]", role="roughness")],
     "Fujii 2012, 'A tiny improvement of Oren-Nayar reflectance model' (improved ON, 'FON')",
 )
 def oren_nayar_fujii(p, g):
@@ -178,7 +225,8 @@ def oren_nayar_fujii(p, g):
 
 
 # --- Phong family ------------------------------------------------------------
-KS_RAW = Param("ks", 0.0, 1e4, 1.0, per_channel=True, unit="1/sr", doc="peak of the specular lobe")
+KS_RAW = Param("ks", 0.0, 1e4, 1.0, per_channel=True, unit="1/sr", doc="peak of the specular lobe", role="specular",
+               affine=True)
 
 
 def _phong_cos(g):
@@ -243,7 +291,8 @@ def blinn_phong_normalized(p, g):
 # --- microfacet --------------------------------------------------------------
 @model(
     "cook_torrance",
-    [KD, F0, Param("roughness", 1e-4, 1.0, 0.5, doc="perceptual roughness; alpha = roughness^2", log_scale=True)],
+    [KD, F0, Param("roughness", 1e-4, 1.0, 0.5, doc="perceptual roughness; alpha = roughness^2", role="roughness",
+                   log_scale=True)],
     "Cook and Torrance 1982, 'A reflectance model for computer graphics', ACM TOG, eq. 4; "
     "terms as in de Vries 2017 (LearnOpenGL 'PBR theory') after Karis 2013, 'Real shading in Unreal Engine 4'",
 )
@@ -258,10 +307,32 @@ def cook_torrance(p, g):
     return p["kd"] * INV_PI + spec * fresnel.schlick(p["f0"], g.hdot)
 
 
-def _microfacet_model(name, d, v, conductor, cite):
+#: where along the conductors of one f0 the starts lie: k as a fraction of the largest k that f0 allows
+ISO_F0_K = (0.05, 0.3, 0.6, 0.9)
+
+
+def conductor_starts(p: Mapping) -> list[dict]:
+    """Starts of a conductor lobe from the Schlick version of the same lobe: conductors of its f0.
+
+    For each channel's f0, extinctions k spread over the range that f0 allows
+    (capped at 10), each with both indices eta of that f0 (:func:`fresnel.iso_f0`).
+    """
+    r = np.clip(np.asarray(p["f0"], float), 0.02, 0.99)
+    k_top = np.minimum(2.0 * np.sqrt(r) / (1.0 - r), 10.0)
+    rest = {n: v for n, v in p.items() if n != "f0"}
+    out = []
+    for t in ISO_F0_K:
+        k = t * k_top
+        for eta in fresnel.iso_f0(r, k):
+            out.append({**rest, "eta": np.clip(eta, 0.01, 10.0), "k": k})
+    return out
+
+
+def _microfacet_model(name, d, v, conductor, cite, surrogate=None):
     fparams = (
-        [Param("eta", 0.01, 10.0, 0.2, per_channel=True, doc="real part of the complex IOR"),
-         Param("k", 0.0, 10.0, 3.0, per_channel=True, doc="imaginary part (extinction) of the complex IOR")]
+        [Param("eta", 0.01, 10.0, 0.2, per_channel=True, doc="real part of the complex IOR", role="ior"),
+         Param("k", 0.0, 10.0, 3.0, per_channel=True, doc="imaginary part (extinction) of the complex IOR",
+               role="ior")]
         if conductor else [F0]
     )
     params = [KD, *fparams, _alpha("alpha_x"), _alpha("alpha_y")]
@@ -277,18 +348,22 @@ def _microfacet_model(name, d, v, conductor, cite):
         f"Anisotropic {dist} microfacet BRDF: kd/pi + D(h) G2(wi, wo) F(h.wo) / (4 (n.wi)(n.wo)),\n"
         f"with the height-correlated Smith G2 of Heitz 2014 and {fr}."
     )
-    return model(name, params, cite, anisotropic=True, linear_colour=not conductor)(fn)
+    return model(name, params, cite, anisotropic=True,
+                 surrogate=Surrogate(surrogate, conductor_starts) if surrogate is not None else None)(fn)
 
 
 _HEITZ = "Heitz 2014, 'Understanding the masking-shadowing function in microfacet-based BRDFs', JCGT, eq. 99"
-_microfacet_model("ggx", microfacet.ggx_d, microfacet.ggx_v, False,
-                  "Walter et al. 2007, 'Microfacet models for refraction through rough surfaces', eq. 33; " + _HEITZ)
-_microfacet_model("beckmann", microfacet.beckmann_d, microfacet.beckmann_v, False,
-                  "Walter et al. 2007, eq. 25 (Beckmann D); " + _HEITZ + " and eq. 72")
+_GGX = _microfacet_model("ggx", microfacet.ggx_d, microfacet.ggx_v, False,
+                         "Walter et al. 2007, 'Microfacet models for refraction through rough surfaces', eq. 33; "
+                         + _HEITZ)
+_BECKMANN = _microfacet_model("beckmann", microfacet.beckmann_d, microfacet.beckmann_v, False,
+                              "Walter et al. 2007, eq. 25 (Beckmann D); " + _HEITZ + " and eq. 72")
 _microfacet_model("ggx_conductor", microfacet.ggx_d, microfacet.ggx_v, True,
-                  "Walter et al. 2007, eq. 33; " + _HEITZ + "; Fresnel: Born and Wolf, Principles of Optics, 14.2")
+                  "Walter et al. 2007, eq. 33; " + _HEITZ + "; Fresnel: Born and Wolf, Principles of Optics, 14.2",
+                  _GGX)
 _microfacet_model("beckmann_conductor", microfacet.beckmann_d, microfacet.beckmann_v, True,
-                  "Walter et al. 2007, eq. 25; " + _HEITZ + "; Fresnel: Born and Wolf, Principles of Optics, 14.2")
+                  "Walter et al. 2007, eq. 25; " + _HEITZ + "; Fresnel: Born and Wolf, Principles of Optics, 14.2",
+                  _BECKMANN)
 
 
 # --- Ward --------------------------------------------------------------------
@@ -340,15 +415,54 @@ def ward_gmd(p, g):
     return p["kd"] * INV_PI + p["ks"] * lobe
 
 
+_AS_CITE = "Ashikhmin and Shirley 2000, 'An anisotropic Phong BRDF model', JGT, eq. 4 (specular) and eq. 5 (diffuse)"
+_AS_SHAPE = [Param("nu", 0.0, 1e4, 100.0, doc="Phong exponent along the tangent", role="exponent", log_scale=True),
+             Param("nv", 0.0, 1e4, 100.0, doc="Phong exponent along the bitangent", role="exponent", log_scale=True)]
+
+
+def _as_terms(p, g):
+    """Ashikhmin-Shirley's diffuse shape D (without its coefficient) and specular lobe S (without Fresnel).
+
+    S = sqrt((nu+1)(nv+1)) / (8 pi) (n.h)^e / ((h.wo) max(cos_i, cos_o)), e = (nu hx^2 + nv hy^2) / (1 - hz^2);
+    D = 28 / (23 pi) (1 - (1 - cos_i/2)^5) (1 - (1 - cos_o/2)^5).
+    """
+    nu, nv = p["nu"], p["nv"]
+    sxy = g.hx**2 + g.hy**2
+    e = safe_div(nu * g.hx**2 + nv * g.hy**2, sxy, 0.5 * (nu + nv))
+    spec = jnp.sqrt((nu + 1.0) * (nv + 1.0)) / (8.0 * math.pi) * safe_pow(g.hz, e) / (g.hdot * jnp.maximum(g.ci, g.co))
+    diff = 28.0 / (23.0 * math.pi) * (1.0 - (1.0 - 0.5 * g.ci) ** 5) * (1.0 - (1.0 - 0.5 * g.co) ** 5)
+    return diff, spec
+
+
+def _as_affine(p, g):
+    """Ashikhmin-Shirley with its diffuse coefficient rd (1 - rs) as one parameter ``a``: affine in (a, rs)."""
+    diff, spec = _as_terms(p, g)
+    return p["a"] * diff + spec * fresnel.schlick(p["rs"], g.hdot)
+
+
+def _as_starts(p: Mapping) -> list[dict]:
+    rs = np.clip(np.asarray(p["rs"], float), 0.0, 0.999)
+    return [{"rd": np.clip(np.asarray(p["a"], float) / (1.0 - rs), 0.0, 1.0), "rs": rs, "nu": p["nu"], "nv": p["nv"]}]
+
+
+#: the affine form of Ashikhmin-Shirley, fitted first (not listed: a fitting device, not a material model)
+_AS_AFFINE = _hidden(Model(
+    "ashikhmin_shirley~affine",
+    (Param("a", 0.0, 1.0, 0.5, per_channel=True, doc="rd (1 - rs)", role="diffuse", affine=True),
+     Param("rs", 0.0, 1.0, 0.05, per_channel=True, doc="specular reflectance at normal incidence", role="specular",
+           affine=True), *_AS_SHAPE),
+    _as_affine, _AS_CITE, anisotropic=True))
+
+
 @model(
     "ashikhmin_shirley",
-    [Param("rd", 0.0, 1.0, 0.5, per_channel=True, doc="diffuse reflectance"),
-     Param("rs", 0.0, 1.0, 0.05, per_channel=True, doc="specular reflectance at normal incidence"),
-     Param("nu", 0.0, 1e4, 100.0, doc="Phong exponent along the tangent", log_scale=True),
-     Param("nv", 0.0, 1e4, 100.0, doc="Phong exponent along the bitangent", log_scale=True)],
-    "Ashikhmin and Shirley 2000, 'An anisotropic Phong BRDF model', JGT, eq. 4 (specular) and eq. 5 (diffuse)",
+    # f is affine in rd for a fixed rs, but rd (1 - rs) couples the two: rs is iterated on, rd projected
+    [Param("rd", 0.0, 1.0, 0.5, per_channel=True, doc="diffuse reflectance", role="diffuse", affine=True),
+     Param("rs", 0.0, 1.0, 0.05, per_channel=True, doc="specular reflectance at normal incidence", role="specular"),
+     *_AS_SHAPE],
+    _AS_CITE,
     anisotropic=True,
-    linear_colour=False,
+    surrogate=Surrogate(_AS_AFFINE, _as_starts),
 )
 def ashikhmin_shirley(p, g):
     """Anisotropic Phong with Fresnel and an energy-coupled diffuse term.
@@ -357,14 +471,8 @@ def ashikhmin_shirley(p, g):
     e = (nu hx^2 + nv hy^2) / (1 - hz^2);
     diff = 28 rd / (23 pi) (1 - rs) (1 - (1 - cos_i/2)^5) (1 - (1 - cos_o/2)^5).
     """
-    nu, nv, rs = p["nu"], p["nv"], p["rs"]
-    sxy = g.hx**2 + g.hy**2
-    e = safe_div(nu * g.hx**2 + nv * g.hy**2, sxy, 0.5 * (nu + nv))
-    spec = (jnp.sqrt((nu + 1.0) * (nv + 1.0)) / (8.0 * math.pi) * safe_pow(g.hz, e)
-            / (g.hdot * jnp.maximum(g.ci, g.co)) * fresnel.schlick(rs, g.hdot))
-    diff = (28.0 / (23.0 * math.pi) * p["rd"] * (1.0 - rs)
-            * (1.0 - (1.0 - 0.5 * g.ci) ** 5) * (1.0 - (1.0 - 0.5 * g.co) ** 5))
-    return diff + spec
+    diff, spec = _as_terms(p, g)
+    return p["rd"] * (1.0 - p["rs"]) * diff + spec * fresnel.schlick(p["rs"], g.hdot)
 
 
 # --- sums of lobes -----------------------------------------------------------
@@ -373,19 +481,17 @@ def sum_of(*lobes: Model) -> Model:
 
     Parameters are named ``<lobe>.<param>`` (``<lobe>2.<param>`` for a repeated
     lobe).  The diffuse coefficient ``kd`` of a combined model is kept in the
-    first lobe only: two diffuse terms could not be told apart by any data.
+    first lobe only (the parameters declared ``kd_term``): two diffuse terms could
+    not be told apart by any data.
     """
-    names, seen = [], {}
-    for m in lobes:
-        seen[m.name] = seen.get(m.name, 0) + 1
-        names.append(m.name if seen[m.name] == 1 else f"{m.name}{seen[m.name]}")
-    keep = [[s for s in m.params if not (s.diffuse and i > 0)] for i, m in enumerate(lobes)]
+    names = [n for n, _ in _lobe_names(lobes)]
+    keep = [[s for s in m.params if not (s.kd_term and i > 0)] for i, m in enumerate(lobes)]
     params = tuple(dataclasses.replace(s, name=f"{n}.{s.name}") for n, ks in zip(names, keep) for s in ks)
 
     def fn(p, g):
         total = 0.0
         for i, (n, m) in enumerate(zip(names, lobes)):
-            sub = {s.name: (p[f"{n}.{s.name}"] if not (s.diffuse and i > 0) else 0.0) for s in m.params}
+            sub = {s.name: (p[f"{n}.{s.name}"] if not (s.kd_term and i > 0) else 0.0) for s in m.params}
             total = total + m.fn(sub, g)
         return total
 
@@ -396,8 +502,35 @@ def sum_of(*lobes: Model) -> Model:
         reciprocal=all(m.reciprocal for m in lobes),
         energy_conserving=False,
         anisotropic=any(m.anisotropic for m in lobes),
-        linear_colour=all(m.linear_colour for m in lobes),
+        surrogate=_sum_surrogate(lobes, names) if any(m.surrogate for m in lobes) else None,
     )
+
+
+def _sum_surrogate(lobes, names) -> Surrogate:
+    """A sum's surrogate: the sum of its lobes' surrogates (a lobe without one stands for itself)."""
+    subs = [m.surrogate.model if m.surrogate else m for m in lobes]
+    sur = get_model("+".join(m.name for m in subs))
+    sub_names = [n for n, _ in _lobe_names(subs)]
+
+    def starts(p):
+        per_lobe = []
+        for m, n, sn in zip(lobes, names, sub_names):
+            mine = {k[len(sn) + 1:]: v for k, v in p.items() if k.startswith(sn + ".")}
+            per_lobe.append([{f"{n}.{k}": v for k, v in d.items()}
+                             for d in (m.surrogate.starts(mine) if m.surrogate else [mine])])
+        k = max(len(c) for c in per_lobe)
+        return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
+
+    return Surrogate(sur, starts)
+
+
+def _lobe_names(lobes):
+    """(prefix, lobe) of each lobe of a sum: its model's name, numbered from the second repeat on."""
+    seen, out = {}, []
+    for m in lobes:
+        seen[m.name] = seen.get(m.name, 0) + 1
+        out.append((m.name if seen[m.name] == 1 else f"{m.name}{seen[m.name]}", m))
+    return out
 
 
 def get_model(name: str | Model) -> Model:
@@ -410,12 +543,13 @@ def get_model(name: str | Model) -> Model:
 @functools.lru_cache(maxsize=None)
 def _get_model(name: str) -> Model:
     # cached: the same sum is the same object, so jitted functions keyed on it are reused
-    if name in _REGISTRY:
-        return _REGISTRY[name]
+    if name in _REGISTRY or name in _HIDDEN:
+        return _REGISTRY.get(name) or _HIDDEN[name]
     parts = [s.strip() for s in name.split("+")]
-    if len(parts) > 1 and all(s in _REGISTRY for s in parts):
-        return sum_of(*(_REGISTRY[s] for s in parts))
-    bad = next((s for s in parts if s not in _REGISTRY), name)
+    known = {**_REGISTRY, **_HIDDEN}
+    if len(parts) > 1 and all(s in known for s in parts):
+        return sum_of(*(known[s] for s in parts))
+    bad = next((s for s in parts if s not in known), name)
     raise BrdfError(f"unknown model '{bad}' (known: {', '.join(_REGISTRY)}; sums as 'lambert+ggx')")
 
 
@@ -429,12 +563,8 @@ _BUILTIN = dict(_REGISTRY)
 def is_builtin(model: Model) -> bool:
     """Whether ``model`` is made only of the models brdffit ships (safe to cache on disk by name)."""
     parts = model.name.split("+")
-    return all(_BUILTIN.get(p) is not None and _REGISTRY.get(p) is _BUILTIN[p] for p in parts) and (
-        model is get_model(model.name))
-
-
-#: The six models of the thesis, in its order.
-THESIS_MODELS = ("lambert", "oren_nayar", "phong", "blinn_phong", "cook_torrance", "ward", "ward_iso")
+    ok = all(p in _HIDDEN or (_BUILTIN.get(p) is not None and _REGISTRY.get(p) is _BUILTIN[p]) for p in parts)
+    return ok and model is get_model(model.name)
 
 
 def as_param_arrays(model: Model, params: Mapping, dtype=np.float64) -> dict[str, np.ndarray]:

@@ -86,9 +86,22 @@ class Layout:
 
     def to_json(self, x) -> dict:
         """Vector -> {name: float or list of floats per channel}."""
-        d = self.unflatten(np.asarray(x, float))
-        return {k: (np.asarray(v).tolist() if self.model.spec(k).per_channel and self.n_channels > 1
-                    else float(np.ravel(v)[0])) for k, v in d.items()}
+        return params_to_json(self.model, self.unflatten(np.asarray(x, float)), self.n_channels)
+
+
+def params_to_json(model: Model, params: Mapping, n_channels: int) -> dict:
+    """{name: float, or a list of n_channels floats for colour parameters with several channels}.
+
+    The one writer of parameters to JSON: fit files, truth files and the viewer's saves.
+    """
+    out = {}
+    for s in model.params:
+        v = np.asarray(params[s.name], float)
+        if s.per_channel and n_channels > 1:
+            out[s.name] = np.broadcast_to(v, (n_channels,)).tolist()
+        else:
+            out[s.name] = float(np.ravel(v)[0])
+    return out
 
 
 def parse_assignments(model: Model | str, items: Sequence[str], fill_defaults: bool = True) -> dict:

@@ -2,19 +2,21 @@
 
 matplotlib (Agg) and corner are imported inside the functions: ``import corner``
 takes seconds, and the CLI should not pay for it unless it draws.  Every PNG is
-written atomically (:func:`brdffit.atomic.atomic_path`).
+written atomically (:func:`brdffit.atomic.atomic_path`).  Fit files and chains
+are read by :mod:`brdffit.results`, as everywhere.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 
 import numpy as np
 
+from .angles import inplane
 from .atomic import atomic_path
 from .errors import BrdfError
+from .results import Chain, FitEntry, load_fit
 
 KINDS = {"corner": "corner plot of the posterior (needs --mcmc)",
          "trace": "trace of every walker, burn-in marked (needs --mcmc)",
@@ -37,80 +39,86 @@ def _save(fig, out):
     return str(out)
 
 
-def load_fit(path) -> dict:
-    try:
-        with open(path, encoding="utf-8") as f:
-            fit = json.load(f)
-    except json.JSONDecodeError as e:
-        raise BrdfError(f"{path}: not a fit file (invalid JSON: {e.msg}, line {e.lineno})") from None
-    if not isinstance(fit, dict) or "model" not in fit or "x" not in fit:
-        raise BrdfError(f"{path}: not a fit file (no 'model' and 'x'): write one with 'brdffit fit -o FIT.json'")
-    return fit
+def corner_truths(chain: Chain) -> list[float]:
+    """The lines a corner plot marks: the least-squares optimum, and 0 on a ``log_noise_scale`` column
+    (the noise scale the sigmas state, log 1)."""
+    return list(chain.x_fit) + [0.0] * (len(chain.labels) - len(chain.x_fit))
 
 
-def load_chain(fit: dict, fit_path=None) -> dict:
-    """The saved chain of a fit, or a BrdfError saying how to make one."""
-    path = fit.get("chain")
-    if not path:
-        raise BrdfError(f"{fit_path or 'the fit'}: no MCMC chain: run 'brdffit fit --mcmc -o FIT.json' first")
-    if not os.path.isabs(path) and fit_path:
-        cand = os.path.join(os.path.dirname(os.path.abspath(fit_path)), os.path.basename(path))
-        path = path if os.path.exists(path) else cand
-    if not os.path.exists(path):
-        raise BrdfError(f"{fit_path or 'the fit'}: its chain file {path} is missing")
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
-
-
-def corner_plot(chain: dict, out, truths=None):
+def corner_figure(chain: Chain, truths=None):
+    """The corner plot of the chain's burnt-in samples (corner.py), with lines at ``truths``."""
     import corner
 
-    labels = [str(v) for v in chain["labels"]]
-    fig = corner.corner(chain["flat"], labels=labels, truths=truths, quantiles=(0.16, 0.5, 0.84),
-                        show_titles=True, title_fmt=".3g")
-    return _save(fig, out)
+    return corner.corner(chain.flat, labels=list(chain.labels), truths=truths, quantiles=(0.16, 0.5, 0.84),
+                         show_titles=True, title_fmt=".3g")
 
 
-def trace_plot(chain: dict, out):
+def corner_plot(chain: Chain, out, truths=None):
+    return _save(corner_figure(chain, truths), out)
+
+
+def trace_figure(chain: Chain):
+    """Every walker's trace, one panel per parameter, the end of burn-in marked."""
     plt = _pyplot()
-    c = chain["chain"]  # (steps, walkers, dim)
-    labels = [str(v) for v in chain["labels"]]
+    c = chain.get_chain()  # (steps, walkers, dim)
+    labels = chain.labels
     fig, axes = plt.subplots(len(labels), 1, figsize=(8, 1.6 * len(labels) + 0.6), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
         ax.plot(c[:, :, i], color="k", alpha=0.25, lw=0.6)
-        ax.axvline(int(chain["burn_in"]), color="C3", lw=1)
+        ax.axvline(chain.burn_in, color="C3", lw=1)
         ax.set_ylabel(labels[i])
     axes[-1, 0].set_xlabel("step (red: end of burn-in)")
     fig.tight_layout()
-    return _save(fig, out)
+    return fig
 
 
-def _inplane(samples, tol=1e-3):
-    """Rows whose directions lie in the plane of incidence, with the signed theta_o (+ on the specular side)."""
-    wi, wo = samples.wi, samples.wo
-    cross = wi[:, 0] * wo[:, 1] - wi[:, 1] * wo[:, 0]
-    keep = np.abs(cross) < tol
-    hi_ = np.hypot(wi[:, 0], wi[:, 1])
-    ho = np.hypot(wo[:, 0], wo[:, 1])
-    same = wi[:, 0] * wo[:, 0] + wi[:, 1] * wo[:, 1] > 0
-    to = np.degrees(np.arccos(np.clip(wo[:, 2], -1, 1)))
-    signed = np.where(same & (ho > 1e-9) & (hi_ > 1e-9), -to, to)
-    ti = np.degrees(np.arccos(np.clip(wi[:, 2], -1, 1)))
-    return keep, np.round(ti, 1), signed
+def trace_plot(chain: Chain, out):
+    return _save(trace_figure(chain), out)
 
 
-def slices_plot(fit: dict, samples, out, chain: dict | None = None, draws=100, seed=0, max_slices=5):
-    """Measured values and the fit along the in-plane slices, one panel per channel (up to 3)."""
-    from . import mcmc
-    from .samples import SampleSet
+def _symlog(ax, values) -> None:
+    """A symmetric log axis with labelled decades (matplotlib's default labels almost none of them)."""
+    from matplotlib import ticker
 
-    plt = _pyplot()
-    keep, ti, signed = _inplane(samples)
+    v = np.abs(values[np.isfinite(values) & (values != 0)])
+    lt = max(1e-3, float(np.percentile(v, 5))) if v.size else 1e-3
+    lt = 10.0 ** math.floor(math.log10(lt))
+    decades = math.log10(max(float(v.max()) if v.size else 1.0, lt) / lt)
+    ax.set_yscale("symlog", linthresh=lt)
+    major = (1.0,) if decades >= 3 else (1.0, 2.0, 5.0)  # a narrow range gets labels between its decades
+    ax.yaxis.set_major_locator(ticker.SymmetricalLogLocator(base=10, linthresh=lt, subs=major))
+    ax.yaxis.set_minor_locator(ticker.SymmetricalLogLocator(base=10, linthresh=lt, subs=np.arange(2, 10)))
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda y, _: f"{y:g}"))
+
+
+def slice_angles(samples, max_slices: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The incidence angles (degrees) of the in-plane slices that hold measured points, and the selector.
+
+    Returns (angles, in-plane mask of rows with a fitted value above the horizon, theta_i rounded to
+    0.1 degree, signed theta_o).  A slice of masked or below-horizon bins (MERL) has no points: left out.
+    """
+    keep, ti, signed = inplane(samples.wi, samples.wo)
+    ti = np.round(ti, 1)
+    keep = keep & samples.mask.any(axis=1) & (samples.wi[:, 2] > 0) & (samples.wo[:, 2] > 0)
     if not keep.any():
-        raise BrdfError("slices: the samples have no pairs in the plane of incidence")
+        raise BrdfError("slices: the samples have no measured pairs in the plane of incidence")
     angles = np.unique(ti[keep])
     if len(angles) > max_slices:
         angles = angles[np.linspace(0, len(angles) - 1, max_slices).round().astype(int)]
+    return angles, keep, ti, signed
+
+
+def slices_figure(fit: FitEntry, samples, chain: Chain | None = None, draws=100, seed=0, max_slices=5):
+    """Measured values and the fit along the in-plane slices, one panel per channel (up to 3)."""
+    from . import mcmc
+    from .params import Layout
+    from .samples import SampleSet
+
+    if Layout(fit.model, samples.n_channels).size != fit.layout.size:
+        raise BrdfError(f"slices: the fit has {len(fit.channels)} channels ({', '.join(fit.channels)}), the "
+                        f"samples {samples.n_channels}: wrong sample file for this fit?")
+    plt = _pyplot()
+    angles, keep, ti, signed = slice_angles(samples, max_slices)
     grid = np.linspace(-89.0, 89.0, 179)
     rows = []
     for a in angles:
@@ -122,12 +130,12 @@ def slices_plot(fit: dict, samples, out, chain: dict | None = None, draws=100, s
     c = samples.n_channels
     dense = SampleSet(np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows]),
                       np.zeros((len(grid) * len(angles), c)), channels=samples.channels)
-    best = mcmc.predict_draws(fit["model"], np.asarray(fit["x"])[None], dense)[0]
+    best = mcmc.predict_draws(fit.model, fit.x[None], dense)[0]
     band = None
     if chain is not None:
-        flat = chain["flat"]
+        flat = chain.flat
         pick = np.random.default_rng(seed).choice(len(flat), size=min(draws, len(flat)), replace=False)
-        pred = mcmc.predict_draws(fit["model"], flat[pick], dense)
+        pred = mcmc.predict_draws(fit.model, flat[pick], dense)
         band = np.percentile(pred, [2.5, 16, 84, 97.5], axis=0)
     n_panels = min(c, 3)
     fig, axes = plt.subplots(1, n_panels, figsize=(5.5 * n_panels, 4), squeeze=False)
@@ -143,32 +151,36 @@ def slices_plot(fit: dict, samples, out, chain: dict | None = None, draws=100, s
             m = keep & (ti == a) & samples.mask[:, ch]
             err = None if samples.sigma is None else samples.sigma[m, ch]
             ax.errorbar(signed[m], samples.values[m, ch], yerr=err, fmt=".", ms=3, color=col, elinewidth=0.6)
-        ax.set_yscale("symlog", linthresh=max(1e-3, float(np.nanpercentile(np.abs(samples.values), 5))))
+        _symlog(ax, np.concatenate([samples.values[keep, ch], best[:, ch]]))
         ax.set_xlabel("θo in the plane of incidence (°, + on the specular side)")
         ax.set_ylabel(f"BRDF (1/sr), {samples.channels[ch]}")
         ax.legend(fontsize=7)
     what = "68% / 95% posterior bands" if band is not None else "no chain: fit only"
-    fig.suptitle(f"{fit['model']}: measured (points) vs fit (lines), {what}", fontsize=9)
+    fig.suptitle(f"{fit.model.name}: measured (points) vs fit (lines), {what}", fontsize=9)
     fig.tight_layout()
-    return _save(fig, out)
+    return fig
+
+
+def slices_plot(fit: FitEntry, samples, out, chain: Chain | None = None, draws=100, seed=0, max_slices=5):
+    return _save(slices_figure(fit, samples, chain, draws, seed, max_slices), out)
 
 
 def plot(fit_path, kind, out, samples_path=None, draws=100, seed=0):
     """Draw plot ``kind`` of the fit file ``fit_path`` to ``out``; returns the path written."""
     if kind not in KINDS:
         raise BrdfError(f"unknown plot kind '{kind}' (known: {', '.join(KINDS)})")
-    fit = load_fit(fit_path)
+    ff = load_fit(fit_path)
     if kind == "corner":
-        chain = load_chain(fit, fit_path)
-        return corner_plot(chain, out, truths=list(chain["x_fit"]) + [1.0] * (len(chain["labels"]) - len(fit["x"])))
+        chain = ff.chain()
+        return corner_plot(chain, out, truths=corner_truths(chain))
     if kind == "trace":
-        return trace_plot(load_chain(fit, fit_path), out)
+        return trace_plot(ff.chain(), out)
     from .io import load_samples
 
-    src = samples_path or fit.get("source")
+    src = samples_path or ff.source
     if not src:
-        raise BrdfError(f"{fit_path}: no 'source' sample file recorded: give --samples FILE")
+        raise BrdfError(f"{fit_path}: no 'source' sample file recorded: give the sample file")
     if not os.path.exists(src):
-        raise BrdfError(f"{fit_path}: its sample file {src} is missing: give --samples FILE")
-    chain = load_chain(fit, fit_path) if fit.get("chain") else None
-    return slices_plot(fit, load_samples(src), out, chain, draws=draws, seed=seed)
+        raise BrdfError(f"{fit_path}: its sample file {src} is missing: give the sample file")
+    chain = ff.chain() if ff.chain_path else None
+    return slices_plot(ff.best, load_samples(src), out, chain, draws=draws, seed=seed)

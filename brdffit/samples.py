@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from .angles import to_angles, to_dirs
 from .errors import BrdfError
 
 
@@ -74,22 +75,12 @@ class SampleSet:
 
     def angles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """theta_i, phi_i, theta_o, phi_o in radians."""
-        def sph(w):
-            return np.arccos(np.clip(w[:, 2], -1, 1)), np.arctan2(w[:, 1], w[:, 0])
-
-        ti, pi_ = sph(self.wi)
-        to, po = sph(self.wo)
-        return ti, pi_, to, po
+        return (*to_angles(self.wi), *to_angles(self.wo))
 
     @classmethod
     def from_angles(cls, theta_i, phi_i, theta_o, phi_o, values, **kw) -> "SampleSet":
         """Build from angles in radians."""
-        def d(t, p):
-            t, p = np.asarray(t, float), np.asarray(p, float)
-            st = np.sin(t)
-            return np.stack([st * np.cos(p), st * np.sin(p), np.cos(t)], -1)
-
-        return cls(d(theta_i, phi_i), d(theta_o, phi_o), values, **kw)
+        return cls(to_dirs(theta_i, phi_i), to_dirs(theta_o, phi_o), values, **kw)
 
     def subset(self, index) -> "SampleSet":
         """Rows ``index`` (a slice, an index array or a boolean mask)."""

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import spherical_to_dir
+from .angles import to_angles, to_dirs
 from .models import Model, get_model, list_models
 from .params import Layout
 
@@ -39,7 +39,7 @@ KNOWN_SILENT: tuple[str, ...] = ()
 
 
 def _d(theta_deg, phi_deg):
-    return np.asarray(spherical_to_dir(math.radians(theta_deg), math.radians(phi_deg)))
+    return to_dirs(math.radians(theta_deg), math.radians(phi_deg))
 
 
 def stress_directions():
@@ -128,13 +128,6 @@ class FitCase:
     optimizer: str = "auto"
 
 
-def _subset(s, keep):
-    from .samples import SampleSet
-
-    return SampleSet(s.wi[keep], s.wo[keep], s.values[keep], sigma=None if s.sigma is None else s.sigma[keep],
-                     channels=s.channels, provenance=dict(s.provenance))
-
-
 def _gen(model, truth, geometry, seed=0, **opts):
     from . import synth
 
@@ -144,8 +137,8 @@ def _gen(model, truth, geometry, seed=0, **opts):
 
 def _single_incidence(model, truth):
     s = _gen(model, truth, "gonio")
-    ti = np.degrees(np.arccos(np.clip(s.wi[:, 2], -1, 1)))
-    return _subset(s, np.abs(ti - 45.0) < 1e-6)
+    ti = np.degrees(to_angles(s.wi)[0])
+    return s.subset(np.abs(ti - 45.0) < 1e-6)
 
 
 def fit_cases() -> list[FitCase]:

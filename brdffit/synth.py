@@ -44,15 +44,14 @@ from . import io as bio
 from .atomic import write_text
 from .errors import BrdfError
 from .models import Model, as_param_arrays, get_model
-from .params import parse_assignments
+from .angles import to_dirs
+from .params import params_to_json, parse_assignments
 from .samples import SampleSet
 
 
 # --- geometries ----------------------------------------------------------------
 def _dirs(theta_deg, phi_deg) -> np.ndarray:
-    t, p = np.radians(theta_deg), np.radians(phi_deg)
-    st = np.sin(t)
-    return np.stack([st * np.cos(p), st * np.sin(p), np.cos(t)], axis=-1)
+    return to_dirs(np.radians(theta_deg), np.radians(phi_deg))
 
 
 def _grid(step, stop, what, start=0.0) -> np.ndarray:
@@ -122,6 +121,30 @@ def merl(rng=None, *, subsample=1, positions="centre", rotate=False):
 
 
 GEOMETRIES = {"inplane": inplane, "gonio": gonio, "hemisphere": hemisphere, "merl": merl}
+
+
+def sample_count(geometry: str, opts: Mapping) -> int:
+    """How many pairs ``geometry`` with ``opts`` makes, at most: known before any is made.
+
+    0 where an option is invalid: the geometry itself then says what is wrong.
+    """
+    try:
+        return _count(geometry, opts)
+    except (BrdfError, ValueError, TypeError, KeyError):
+        return 0
+
+
+def _count(geometry: str, opts: Mapping) -> int:
+    if geometry == "hemisphere":
+        return int(opts["n"])
+    if geometry == "merl":
+        return int(np.prod([len(range(0, n, opts["subsample"])) for n in bio.MERL_SHAPE]))
+    ti = _grid(opts["theta_i_step"], opts["theta_i_max"], "theta_i")
+    to = _grid(opts["theta_o_step"], opts["theta_o_max"], "theta_o")
+    if geometry == "inplane":
+        return len(ti) * (2 * len(to) - 1)
+    n_phi_i = 1 if opts["phi_i_step"] == 0 else len(_azimuths(opts["phi_i_step"], "phi_i"))
+    return len(ti) * n_phi_i * (1 + len(to) * len(_azimuths(opts["phi_o_step"], "phi_o")))
 
 
 def geometry_options(geometry: str, options: Mapping) -> dict:
@@ -240,7 +263,8 @@ def _channel_names(params, model, channels):
 
 
 def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry: str = "gonio", seed: int = 0,
-             noise: Instrument | None = None, *, channels: Sequence[str] | None = None, **options):
+             noise: Instrument | None = None, *, channels: Sequence[str] | None = None, max_memory=None,
+             **options):
     """Sample ``model`` with ``params`` on ``geometry`` through the instrument ``noise``.
 
     ``params``: a dict, or ``NAME=VALUE`` strings as on the command line;
@@ -252,9 +276,12 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
     Returns ``(samples, truth)``: samples with sigma (None when the instrument
     is noise-free) and, for the merl geometry, solid-angle weights; truth a
     JSON-ready dict.  ``truth["effects"]`` lists the rows made outliers or
-    saturated and how many pairs the blind cone removed.
+    saturated and how many pairs the blind cone removed.  The memory the
+    samples need is estimated before any is made (:mod:`brdffit.resources`);
+    ``max_memory`` (bytes or ``"4G"``) caps it below what the machine has free.
     """
     from . import __version__
+    from .resources import check, generate_bytes
 
     model = get_model(model)
     if isinstance(params, Mapping):
@@ -267,6 +294,9 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
     names = _channel_names(params, model, channels)
     n_ch = len(names)
     opts = geometry_options(geometry, options)
+    n_pairs = sample_count(geometry, opts)
+    check(generate_bytes(n_pairs, n_ch), f"{n_pairs:,} samples x {n_ch} channels", "n" if geometry == "hemisphere"
+          else None, max_memory)
     p = {s.name: (np.broadcast_to(params[s.name], (n_ch,)) if s.per_channel else params[s.name]) for s in model.params}
 
     rng = np.random.default_rng(seed)
@@ -307,12 +337,11 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
         zero = int(np.count_nonzero(sigma == 0))
         if zero:
             raise BrdfError(f"the noise model gives sigma 0 at {zero} sample values (where the BRDF is flat or 0): "
-                            "add a noise floor (floor > 0, --floor)")
+                            "add a noise floor (floor > 0)")
     weights = bio.merl_weights()[bio.merl_index(wi, wo)] if geometry == "merl" else None
     truth = {
         "model": model.name,
-        "params": {s.name: (np.broadcast_to(params[s.name], (n_ch,)).tolist() if s.per_channel and n_ch > 1
-                            else float(np.ravel(params[s.name])[0])) for s in model.params},
+        "params": params_to_json(model, params, n_ch),
         "channels": list(names),
         "geometry": {"name": geometry, **opts},
         "noise": noise.to_json(),

@@ -36,7 +36,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import io
-import json
 import os
 import sys
 import time
@@ -45,11 +44,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .atomic import write_text
+from .angles import inplane
 from .errors import BrdfError
-from .models import Model, get_model, list_models
-from .render import (Camera, DirectionalLight, FitEntry, Needs, Object, PointLight, Renderer, Scene, Transform,
-                     as_scene, load_fit, tonemap, write_exr, write_png)
+from .models import Model, list_models
+from .params import params_to_json
+from .render import (Camera, DirectionalLight, Needs, Object, PointLight, Renderer, Scene, Transform, as_scene,
+                     tonemap, write_exr, write_png)
+from .results import FitEntry, FitFile, load_fit, material, save_document
 
 #: the viewer's light before any change: the preview's key light
 DEFAULT_LIGHT = PointLight((3.0, 3.0, 3.5), (1.0, 1.0, 1.0), 60.0)
@@ -102,30 +103,25 @@ def _png_bytes(rgb8: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _entries_of(source) -> tuple[list[FitEntry], dict]:
-    """Fit entries and the parsed fit dict (empty for a bare model) from what the user passed."""
+def _entries_of(source) -> tuple[list[FitEntry], FitFile | None]:
+    """Fit entries and the fit file they came from (None for a bare model) from what the user passed."""
     if hasattr(source, "to_json"):  # a FitResult
         source = source.to_json()
-    if isinstance(source, (str, os.PathLike)) and os.fspath(source).lower().endswith(".json"):
-        path = os.fspath(source)
-        entries = load_fit(path, every=True)
-        with open(path, encoding="utf-8") as fh:
-            return entries, json.load(fh)
-    if isinstance(source, Mapping):
-        return load_fit(source, every=True), dict(source)
+    if isinstance(source, (str, os.PathLike)) and os.fspath(source).lower().endswith(".json") or \
+            isinstance(source, Mapping):
+        ff = load_fit(source)
+        return list(ff.entries), ff
     if isinstance(source, (str, Model)):
-        m = get_model(source)
-        return [FitEntry(m, {}, label=m.name)], {}
+        return [material(source, {}, complete=False)], None
     if isinstance(source, FitEntry):
-        return [source], {}
+        return [source], None
     if isinstance(source, tuple) and len(source) == 2:
-        m = get_model(source[0])
-        return [load_fit({"model": m.name, "params": dict(source[1])})[0]], {}
+        return [material(source[0], dict(source[1]), complete=False)], None
     if isinstance(source, Sequence):
         out = []
         for s in source:
             out.extend(_entries_of(s)[0])
-        return out, {}
+        return out, None
     raise BrdfError(f"viewer: cannot show {type(source).__name__} (give a fit file, fit dict, FitResult, "
                     "model name or (model, params))")
 
@@ -146,9 +142,9 @@ class Viewer:
 
         self._W = W
         self.coalesce_s = float(coalesce_s)
-        self.entries, self.data = _entries_of(source)
+        self.entries, self.fit_file = _entries_of(source)
         fitted = {e.model.name for e in self.entries}
-        self.entries += [FitEntry(get_model(n), {}, label=f"{n} (defaults)") for n in list_models()
+        self.entries += [material(n, {}, label=f"{n} (defaults)", complete=False) for n in list_models()
                          if n not in fitted]
         self.scene_spec = os.fspath(scene) if isinstance(scene, (str, os.PathLike)) else None
         base = as_scene(scene)
@@ -175,21 +171,17 @@ class Viewer:
     # --- sources -------------------------------------------------------------------
     def _load_chain(self):
         """(entry index, layout, flat chain) of the posterior, when the fit file saved its chain."""
-        path = self.data.get("chain")
-        if not path or not os.path.isfile(path) or "model" not in self.data:
+        ff = self.fit_file
+        if ff is None or not ff.chain_path or not os.path.isfile(ff.chain_path):
             return None
-        from .params import Layout
-
-        k = next((i for i, e in enumerate(self.entries) if e.model.name == self.data["model"]), None)
+        k = next((i for i, e in enumerate(self.entries) if e.model.name == ff.best.model.name), None)
         if k is None:
             return None
-        e = self.entries[k]
-        layout = Layout(e.model, len(e.channels), tuple(e.channels))
-        flat = np.load(path)["flat"][:, :layout.size]
-        return k, layout, flat
+        layout = self.entries[k].layout
+        return k, layout, ff.chain().flat[:, :layout.size]
 
     def _load_samples(self):
-        path = self.data.get("source")
+        path = self.fit_file.source if self.fit_file is not None else None
         if not path or not os.path.isfile(path):
             return None
         from .io import load_samples
@@ -484,15 +476,11 @@ class Viewer:
         s = self.samples
         if s is None:
             return None
-        ti = np.degrees(np.arccos(np.clip(s.wi[:, 2], -1, 1)))
-        to = np.degrees(np.arccos(np.clip(s.wo[:, 2], -1, 1)))
-        dphi = np.arctan2(s.wo[:, 1], s.wo[:, 0]) - np.arctan2(s.wi[:, 1], s.wi[:, 0])
-        inplane = (np.abs(np.sin(dphi)) < 0.02) | (to < 1e-6) | (ti < 1e-6)
-        sel = inplane & (np.abs(ti - theta_i) <= tol)
+        keep, ti, signed = inplane(s.wi, s.wo)
+        sel = keep & (np.abs(ti - theta_i) <= tol)
         if not np.any(sel):
             return None
-        sign = np.where(np.cos(dphi[sel]) < 0, 1.0, -1.0)
-        return sign * to[sel], s.values[sel]
+        return signed[sel], s.values[sel]
 
     def slice_png(self, view: View | None = None) -> bytes:
         """The in-plane slice of the current model (and the compared one, and the measured points) as PNG."""
@@ -573,15 +561,11 @@ class Viewer:
     def fit_json(self, fit_path="FIT.json", png_path="OUT.png", exr_path=None) -> dict:
         """The current material as a fit file (``brdffit fit``'s format), with the view under ``view``."""
         e = self.entry()
-        params = {}
-        for s in e.model.params:
-            val = np.asarray(e.params[s.name], float)
-            params[s.name] = (np.broadcast_to(val, (len(e.channels),)).tolist() if s.per_channel
-                              and len(e.channels) > 1 else float(np.ravel(val)[0]))
+        params = params_to_json(e.model, {**e.model.defaults(), **e.params}, len(e.channels))
         v = self.view()
         out = {"model": e.model.name, "params": params, "channels": list(e.channels), "label": e.label}
-        if self.data.get("source"):
-            out["source"] = self.data["source"]
+        if self.fit_file is not None and self.fit_file.source:
+            out["source"] = self.fit_file.source
         view = {"light": {"kind": type(v.light).__name__, **dataclasses.asdict(v.light)}, "ambient": v.ambient,
                 "camera": dataclasses.asdict(v.camera), "transform": dataclasses.asdict(v.transform),
                 "exposure": v.exposure, "tone": self.tone, "size": list(self.renderer.size)}
@@ -609,7 +593,7 @@ class Viewer:
         frame = r.render(v.entry.model, v.entry.params, [v.light], v.ambient)
         write_png(png, frame.srgb8(v.exposure, self.tone))
         write_exr(exr, frame.planes)
-        write_text(fit, json.dumps(self.fit_json(fit, png, exr), indent=2) + "\n")
+        save_document(fit, self.fit_json(fit, png, exr))
         return png, exr, fit
 
     def _save_clicked(self):

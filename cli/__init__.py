@@ -1,1 +1,1 @@
-"""Command-line front end of brdffit (the library never imports this package)."""
+"""Command-line front end of brdffit, installed as ``brdffit.cli`` (the library never imports it)."""

@@ -21,6 +21,9 @@ def add_parser(sub):
 def run(args):
     import os
 
+    from .common import output_folder
+
+    output_folder(args.output, "-o")
     if not args.cache:
         os.environ["BRDFFIT_NO_CACHE"] = "1"  # read when brdffit is first imported, just below
     from brdffit import bench

@@ -10,23 +10,34 @@ def add_parser(sub):
     p.add_argument("file", help="sample file, or a folder of sample files (batch fit)")
     p.add_argument("--model", "-m", default="cook_torrance",
                    help="model name, a sum such as lambert+ggx, a comma list, or 'all' (default cook_torrance)")
-    p.add_argument("--optimizer", default="auto", help="solver (see 'brdffit fit --list-optimizers'); default auto")
+    p.add_argument("--optimizer", default="auto", help="solver: auto, varpro, lm, optimistix-lm|dogleg|gn|bfgs, "
+                   "jaxopt-lbfgsb, nlopt-lbfgs|slsqp|bobyqa|crs2|isres|mlsl|direct, scipy-trf (default auto)")
     p.add_argument("--loss", default="wls", help="wls, cosine, log, cbrt, huber, cauchy (default wls)")
     p.add_argument("--loss-scale", type=float, default=None, help="scale of the robust losses")
     p.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (space-filling design)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=200)
-    p.add_argument("--radians", action="store_true", help="angles of the CSV file are in radians")
-    p.add_argument("--merl-positions", choices=("centre", "edge"), default="centre")
+    p.add_argument("--seed", type=int, default=0, help="seed of the multi-start design and of MCMC (default 0)")
+    p.add_argument("--max-steps", type=int, default=200, help="step limit of the solver (default 200)")
+    unit = p.add_mutually_exclusive_group()
+    unit.add_argument("--radians", action="store_true", help="the angles of a text file are in radians "
+                      "(CSV default: degrees)")
+    unit.add_argument("--degrees", action="store_true", help="the angles of a text file are in degrees "
+                      "(ASTM default: radians)")
+    p.add_argument("--channels", metavar="COLS", help="the value columns to read, comma-separated (default: every "
+                   "column that is not an angle or a sigma)")
+    p.add_argument("--merl-positions", choices=("centre", "edge"), default="centre",
+                   help="where a MERL bin's sample lies: the bin's centre (default) or its lower edge")
     p.add_argument("--no-weights", action="store_true", help="ignore solid-angle weights of a MERL grid")
     p.add_argument("--output", "-o", help="FIT.json (a folder for a batch)")
     p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee after the fit")
     p.add_argument("--walkers", type=int, default=None, help="MCMC walkers (default: 4 x parameters, even)")
-    p.add_argument("--steps", type=int, default=2000, help="MCMC steps per walker")
+    p.add_argument("--steps", type=int, default=None, help="MCMC steps per walker (default: until the chain is 50 "
+                   "autocorrelation times long, at most 20,000)")
     p.add_argument("--noise-scale", action="store_true", help="MCMC: fit an unknown noise scale too")
     p.add_argument("--likelihood", default="gaussian", help="MCMC likelihood: gaussian or student")
     p.add_argument("--prior", action="append", default=[], metavar="NAME=uniform|loguniform",
                    help="MCMC prior of one parameter (default uniform within its bounds)")
+    p.add_argument("--max-memory", metavar="SIZE", help="refuse work that would need more memory (e.g. 4G; default: "
+                   "what the machine has free)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
 
@@ -34,14 +45,18 @@ def add_parser(sub):
 def _fmt(v, e):
     if isinstance(v, list):
         return ", ".join(_fmt(a, b) for a, b in zip(v, e))
+    if v is None:
+        return "not finite"
     if e is None:
         return f"{v:.6g} (at bound)"
     return f"{v:.6g} ± {e:.2g}"
 
 
 def print_fit(r):
-    print(f"model {r.model}   optimizer {r.optimizer}   loss {r.loss_name}   samples {r.n_samples}"
-          f"   channels {','.join(r.channels)}")
+    used = f"{r.n_residuals} values fitted ({r.n_samples} samples x {len(r.channels)} channels" + (
+        f", {r.n_samples * len(r.channels) - r.n_residuals} masked)" if r.n_residuals < r.n_samples * len(r.channels)
+        else ")")
+    print(f"model {r.model}   optimizer {r.optimizer}   loss {r.loss_name}   {used}   channels {','.join(r.channels)}")
     js = r.to_json()
     width = max(len(k) for k in js["params"])
     for k, v in js["params"].items():
@@ -61,71 +76,92 @@ def print_comparison(results):
     print(f"best by BIC: {results[0].model}")
 
 
+def print_posterior(post) -> None:
+    """A short table of the posterior."""
+    rows = []
+    for name, st in post.summary.items():
+        vals = {k: [v] if not isinstance(v, list) else v for k, v in st.items()}
+        for c in range(len(vals["mean"])):
+            lab = name if len(vals["mean"]) == 1 else f"{name}[{c}]"
+            rows.append((lab, *(float(vals[k][c]) for k in ("mean", "std", "q2.5", "q50", "q97.5"))))
+    width = max([len(r[0]) for r in rows] + [9])
+    print(f"posterior (MCMC)\n  {'parameter':<{width}} {'mean':>11} {'std':>10} {'2.5%':>11} {'median':>11} "
+          f"{'97.5%':>11}")
+    for r in rows:
+        print(f"  {r[0]:<{width}} {r[1]:>11.5g} {r[2]:>10.3g} {r[3]:>11.5g} {r[4]:>11.5g} {r[5]:>11.5g}")
+    m = post.mcmc
+    print(f"  walkers {m['walkers']}   steps {m['steps']}   burn-in {m['burn_in']}   thin {m['thin']}   "
+          f"acceptance {m['acceptance_fraction']:.2f}")
+    print(f"  {m['message']}")
+
+
 def _models(text):
     import brdffit
+    from brdffit.errors import BrdfError
 
     if text.strip() == "all":
         return brdffit.list_models()
     names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise BrdfError(f"--model '{text}': no model named (e.g. --model cook_torrance, or a list a,b)")
     for n in names:
         brdffit.get_model(n)  # validates
     return names
 
 
+def _options(args) -> dict:
+    return dict(optimizer=args.optimizer, loss=args.loss, starts=args.starts, seed=args.seed,
+                max_steps=args.max_steps, loss_scale=args.loss_scale, use_weights=not args.no_weights,
+                max_memory=args.max_memory)
+
+
+def read_options(args) -> dict:
+    """How to read the sample files: angle unit, MERL positions, value columns."""
+    channels = [c.strip() for c in args.channels.split(",") if c.strip()] if args.channels else None
+    return dict(radians=True if args.radians else False if args.degrees else None, positions=args.merl_positions,
+                channels=channels)
+
+
 def run(args):
-    import json
-
     import brdffit
-    from brdffit import fitting, io
-    from brdffit.atomic import atomic_write
-    from brdffit.errors import BrdfError
+    from brdffit import fitting, io, results
 
-    if args.loss not in fitting.LOSSES:
-        raise BrdfError(f"unknown loss '{args.loss}' (known: {', '.join(fitting.LOSSES)})")
-    if args.optimizer not in fitting.OPTIMIZERS:
-        raise BrdfError(f"unknown optimizer '{args.optimizer}' (known: {', '.join(fitting.OPTIMIZERS)})")
-    if args.starts < 1:
-        raise BrdfError(f"--starts must be at least 1, not {args.starts}")
+    from .common import output_file
+
     models = _models(args.model)
+    if os.path.isdir(args.file):
+        return _batch(args, models[0])
+    output_file(args.output, (".json",), "-o", required=False)  # before any work
     if args.mcmc:
         from brdffit import mcmc
 
         mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior)
-    if os.path.isdir(args.file):
-        return _batch(args, models[0])
-    samples = io.load_samples(args.file, radians=args.radians or None, positions=args.merl_positions)
-    kw = dict(optimizer=args.optimizer, loss=args.loss, starts=args.starts, seed=args.seed,
-              max_steps=args.max_steps, loss_scale=args.loss_scale, use_weights=not args.no_weights)
-    results = fitting.compare(samples, models, **kw) if len(models) > 1 else [fitting.fit(samples, models[0], **kw)]
-    for r in results:
-        print_fit(r)
-    if len(results) > 1:
-        print_comparison(results)
-    out = results[0].to_json()
-    out["source"] = os.path.abspath(args.file)
-    if len(results) > 1:
-        out["fits"] = [r.to_json() for r in results]
-        out["best"] = results[0].model
+    samples = io.load_samples(args.file, **read_options(args))
     if args.mcmc:
-        from brdffit import mcmc
-
-        post = mcmc.sample(samples, results[0], walkers=args.walkers, steps=args.steps, seed=args.seed,
+        mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior,
+                           samples.n_channels, args.noise_scale)
+    kw = _options(args)
+    fits = fitting.compare(samples, models, **kw) if len(models) > 1 else [fitting.fit(samples, models[0], **kw)]
+    for r in fits:
+        print_fit(r)
+    if len(fits) > 1:
+        print_comparison(fits)
+    post = None
+    if args.mcmc:
+        post = mcmc.sample(samples, fits[0], walkers=args.walkers, steps=args.steps, seed=args.seed,
                            noise_scale=args.noise_scale, likelihood=args.likelihood,
                            priors=mcmc.parse_priors(args.prior), progress=not args.quiet,
-                           chain_path=(os.path.splitext(args.output)[0] + ".chain.npz") if args.output else None)
-        out.update(post)
-        mcmc.print_summary(post)
+                           max_memory=args.max_memory)
+        print_posterior(post)
     if args.output:
-        with atomic_write(args.output) as f:
-            json.dump(out, f, indent=2)
+        for w in results.save_fit(args.output, fits, source=args.file, posterior=post):
+            print(f"warning: {w}")
         print(f"wrote {args.output}")
     return 0
 
 
 def _batch(args, model):
-    import json
-
-    from brdffit import fitting, io
+    from brdffit import fitting, io, results
     from brdffit.atomic import atomic_write
     from brdffit.errors import BrdfError
 
@@ -135,14 +171,12 @@ def _batch(args, model):
     if not args.output:
         raise BrdfError("a batch fit needs --output FOLDER")
     sets = [io.load_samples(os.path.join(args.file, f), radians=args.radians or None) for f in files]
-    results = fitting.fit_batch(sets, model, loss=args.loss, max_steps=args.max_steps, progress=not args.quiet)
+    fits = fitting.fit_batch(sets, model, loss=args.loss, max_steps=args.max_steps, progress=not args.quiet)
     os.makedirs(args.output, exist_ok=True)
-    rows = ["file,model,rmse,loss,converged," + ",".join(results[0].labels)]
-    for f, r in zip(files, results):
-        js = r.to_json()
-        js["source"] = os.path.abspath(os.path.join(args.file, f))
-        with atomic_write(os.path.join(args.output, os.path.splitext(f)[0] + ".fit.json")) as fh:
-            json.dump(js, fh, indent=2)
+    rows = ["file,model,rmse,loss,converged," + ",".join(fits[0].labels)]
+    for f, r in zip(files, fits):
+        results.save_fit(os.path.join(args.output, os.path.splitext(f)[0] + ".fit.json"), r,
+                         source=os.path.join(args.file, f))
         rows.append(f"{f},{r.model},{r.rmse:.6g},{r.loss:.6g},{r.converged}," + ",".join(f"{v:.6g}" for v in r.x))
         print(f"{f:<32} rmse {r.rmse:.5g}  {'converged' if r.converged else 'NOT converged'}")
     with atomic_write(os.path.join(args.output, "summary.csv")) as fh:

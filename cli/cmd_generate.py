@@ -31,6 +31,8 @@ def add_parser(sub):
     p.add_argument("--output", "-o", required=True, metavar="FILE.csv", help="output file, .csv or .binary")
     p.add_argument("--channels", metavar="NAMES", help="channel names, comma-separated (default r,g,b for three)")
     p.add_argument("--digits", type=int, default=9, help="significant digits in the CSV (default 9; 17 is lossless)")
+    p.add_argument("--max-memory", metavar="SIZE", help="refuse work that would need more memory (e.g. 4G; default: "
+                   "what the machine has free)")
     g = p.add_argument_group("geometry options (each only for the geometries that have it)")
     g.add_argument("--theta-i-step", type=float, help="incidence step, degrees (inplane, gonio)")
     g.add_argument("--theta-i-max", type=float, help="largest incidence angle, degrees (inplane, gonio)")
@@ -52,18 +54,15 @@ def run(args):
     from pathlib import Path
 
     from brdffit import synth
-    from brdffit.errors import BrdfError
 
-    out = Path(args.output)
-    if out.suffix.lower() not in (".csv", ".binary"):
-        raise BrdfError(f"{args.output}: the output must end in .csv or .binary")
-    if not out.parent.is_dir():
-        raise BrdfError(f"{args.output}: the folder '{out.parent}' does not exist")
+    from .common import output_file
+
+    out = Path(output_file(args.output, (".csv", ".binary"), "-o"))
     options = {k: getattr(args, k) for k in GEOMETRY_OPTIONS if getattr(args, k) is not None}
     noise = synth.Instrument(**{k: getattr(args, k) for k in NOISE_FLAGS if getattr(args, k) is not None})
     channels = [c.strip() for c in args.channels.split(",")] if args.channels else None
     samples, truth = synth.generate(args.model, args.param, args.geometry, args.seed, noise,
-                                    channels=channels, **options)
+                                    channels=channels, max_memory=args.max_memory, **options)
     path, tpath = synth.write_generated(out, samples, truth, digits=args.digits)
     print(f"wrote {samples.n} samples x {samples.n_channels} channels to {path} and the truth to {tpath}")
     return 0

@@ -18,10 +18,13 @@ def run(args):
     from brdffit import plots
     from brdffit.errors import BrdfError
 
+    from .common import output_file
+
     if args.kind not in plots.KINDS:
         raise BrdfError(f"unknown plot kind '{args.kind}' (known: {', '.join(plots.KINDS)})")
     if args.draws < 1:
         raise BrdfError(f"--draws must be at least 1, not {args.draws}")
+    output_file(args.output, (".png",), "-o")
     out = plots.plot(args.fit, args.kind, args.output, samples_path=args.samples, draws=args.draws, seed=args.seed)
     print(f"wrote {out}")
     return 0

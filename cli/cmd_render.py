@@ -42,6 +42,8 @@ def add_parser(sub):
     p.add_argument("--specular-map", metavar="IMAGE", help="specular colour texture (sRGB)")
     p.add_argument("--gbuffer", metavar="DIR", help="also write each G-buffer target as a PNG into DIR")
     p.add_argument("--time", action="store_true", help="print the passes' times and compilations")
+    p.add_argument("--max-memory", metavar="SIZE", help="refuse work that would need more memory (e.g. 4G; default: "
+                   "what the machine has free)")
     p.set_defaults(run=run)
 
 
@@ -86,29 +88,18 @@ def parse_light(text: str):
     return DirectionalLight(xyz, colour, 1.0 if intensity is None else intensity)
 
 
-def _output_path(path: str, suffix: str, what: str) -> str:
-    from brdffit.errors import BrdfError
-
-    if not path.lower().endswith(suffix):
-        raise BrdfError(f"{what} '{path}': the file name must end in {suffix}")
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise BrdfError(f"{what} '{path}': folder {folder} does not exist")
-    return path
-
-
 def _entries(args):
     """Fit entries from the fit files and --model, with --param overrides applied."""
     import brdffit
     from brdffit.errors import BrdfError
-    from brdffit.render import FitEntry, load_fit
+    from brdffit.results import FitEntry, load_fit, material
 
     entries = []
     for path in args.fits:
-        entries.extend(load_fit(path, every=args.compare))  # the best fit, or with --compare every fit
+        ff = load_fit(path)
+        entries.extend(ff.entries if args.compare else [ff.best])  # the best fit, or with --compare every fit
     for name in args.model:
-        m = brdffit.get_model(name)
-        entries.append(FitEntry(m, {}, label=m.name))
+        entries.append(material(name, {}, complete=False))
     if not entries:
         raise BrdfError("nothing to render: give FIT.json or --model NAME")
     if args.param:
@@ -148,10 +139,12 @@ def run(args):
     from brdffit.render import Camera, Comparison, Needs, Renderer, gbuffer_images, write_png
     from brdffit.render.shade import check_colour
 
+    from .common import output_file
+
     # everything is checked before anything is rendered or written
     size = parse_size(args.size)
-    out = _output_path(args.output, ".png", "-o")
-    exr = _output_path(args.exr, ".exr", "--exr") if args.exr else None
+    out = output_file(args.output, (".png",), "-o")
+    exr = output_file(args.exr, (".exr",), "--exr", required=False)
     if args.exr_half and not exr:
         raise BrdfError("--exr-half needs --exr OUT.exr")
     if args.gbuffer and os.path.exists(args.gbuffer) and not os.path.isdir(args.gbuffer):
@@ -169,7 +162,7 @@ def run(args):
     needs = Needs.all() if args.gbuffer else Needs()
     for e in entries:
         needs = needs | Needs.of(e.model, scene)  # one geometry pass serves every material
-    r = Renderer(scene, camera, size, needs=needs)
+    r = Renderer(scene, camera, size, needs=needs, panels=len(entries), max_memory=args.max_memory)
     frames, times = [], []
     for e in entries:
         t0 = time.perf_counter()

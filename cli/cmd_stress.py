@@ -17,11 +17,13 @@ def add_parser(sub):
 
 
 def run(args):
-    import json
-
     from brdffit import stress
     from brdffit.atomic import write_text
+    from brdffit.results import dumps
 
+    from .common import output_file
+
+    output_file(args.output, (".json",), "-o", required=False)
     res = stress.run(args.model, fits=not args.no_fits, progress=True)
     for r in res["nonfinite"]:
         if r["nonfinite"] or r["negative"]:
@@ -37,5 +39,5 @@ def run(args):
     if res["fits"]:
         print(f"hard fits: {len(res['fits'])}, silently wrong: {res['silently_wrong']}")
     if args.output:
-        write_text(args.output, json.dumps(res, indent=1, default=str) + "\n")
+        write_text(args.output, dumps(res))  # strict JSON: a chi-square that is not finite is null
     return 1 if res["nonfinite_total"] or res["negative_total"] or res["silently_wrong"] else 0

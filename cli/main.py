@@ -1,7 +1,9 @@
 """``brdffit``: parse, call one library function, turn library errors into one line and exit 2.
 
 Subcommands live in their own modules and import the library lazily, so that
-``brdffit --help`` and argument errors answer without loading JAX.
+``brdffit --help`` and argument errors answer without loading JAX.  The
+library's messages name values and parameters; here an option's library name
+(``starts``) becomes its flag (``--starts``).
 """
 
 from __future__ import annotations
@@ -10,16 +12,16 @@ import argparse
 import importlib
 import sys
 
-#: subcommand -> module in this package defining ``add_parser(subparsers)`` and ``run(args)``
+#: subcommand -> module of this package defining ``add_parser(subparsers)`` and ``run(args)``
 COMMANDS = {
-    "models": "cli.cmd_models",
-    "eval": "cli.cmd_models",
-    "generate": "cli.cmd_generate",
-    "fit": "cli.cmd_fit",
-    "plot": "cli.cmd_plot",
-    "render": "cli.cmd_render",
-    "bench": "cli.cmd_bench",
-    "stress": "cli.cmd_stress",
+    "models": ".cmd_models",
+    "eval": ".cmd_models",
+    "generate": ".cmd_generate",
+    "fit": ".cmd_fit",
+    "plot": ".cmd_plot",
+    "render": ".cmd_render",
+    "bench": ".cmd_bench",
+    "stress": ".cmd_stress",
 }
 
 
@@ -34,24 +36,49 @@ def build_parser() -> Parser:
     parser = Parser(prog="brdffit", description="Fit, sample and preview analytic BRDF models.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
-    done = set()
-    for name, modname in COMMANDS.items():
-        if modname in done:
-            continue
-        try:
-            mod = importlib.import_module(modname)
-        except ModuleNotFoundError as e:
-            if e.name == modname:
-                continue  # a subcommand not built yet
-            raise
-        mod.add_parser(sub)
-        done.add(modname)
+    for modname in dict.fromkeys(COMMANDS.values()):
+        importlib.import_module(modname, __package__).add_parser(sub)
     return parser
 
 
+#: library options whose flag is not the plain spelling of their name
+FLAGS = {"radians=True": "--radians", "radians=False": "--degrees", "samples_path": "--samples"}
+
+
+def flag(option: str) -> str:
+    """The command-line flag of a library option name: ``max_steps`` -> ``--max-steps``."""
+    return FLAGS.get(option) or "--" + option.replace("_", "-")
+
+
+def message(e: Exception) -> str:
+    """One line for a library error or an OS error, options named by their flags."""
+    from brdffit.errors import BrdfError
+
+    if isinstance(e, BrdfError) and e.option is not None:
+        return " ".join(e.named(flag(e.option)).split())
+    if isinstance(e, OSError) and e.filename:
+        return f"{e.filename}: {e.strerror}"
+    return " ".join(str(e).split())
+
+
+def _terminate(signum, frame):
+    """SIGTERM as an exception: every atomic write in flight removes its temporary file on the way out."""
+    raise SystemExit(128 + signum)
+
+
 def main(argv=None) -> int:
+    import signal
+
+    from .common import show_warnings
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command:
+        show_warnings(args.command)
+    try:
+        signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread (an embedding application): leave its handlers alone
+        pass
     if args.version:
         from brdffit import __version__
 
@@ -72,8 +99,7 @@ def main(argv=None) -> int:
         from brdffit.errors import BrdfError
 
         if isinstance(e, (BrdfError, OSError)):
-            msg = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
-            print(f"brdffit {args.command}: error: {msg}", file=sys.stderr)
+            print(f"brdffit {args.command}: error: {message(e)}", file=sys.stderr)
             return 2
         raise
 

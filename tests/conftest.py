@@ -40,10 +40,20 @@ def interior_params(model, rng, n_channels=None):
 
 def run_cli(*args, cwd=None, timeout=300):
     """Run ``brdffit`` as a user would; returns CompletedProcess with text output."""
-    return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "brdffit.cli.main", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd or ROOT, timeout=timeout)
 
 
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _bounded_compiled_code():
+    """Forget the compiled functions after each test module: the suite compiles hundreds of kernels, and
+    LLVM maps each into memory (the kernel's limit of memory maps is 65,530)."""
+    yield
+    from brdffit.fitting import solvers
+
+    solvers.clear()

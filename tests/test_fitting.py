@@ -85,22 +85,25 @@ def test_optimum_on_a_bound_in_few_steps(optimizer):
 
 
 def test_multistart_finds_what_a_single_start_misses():
-    """A sharp GGX lobe seen by 300 random samples: the data-driven start falls into a false minimum."""
+    """A sharp GGX lobe seen by 300 random samples: the single data-driven start of earlier versions falls
+    into a false minimum; a multi-start, and the default search, find the truth."""
     truth = {"kd": 0.5, "f0": 0.5, "alpha_x": 0.15, "alpha_y": 0.3}
     s = synth.generate("ggx", truth, "hemisphere", seed=1, n=300)[0]
-    single = fitting.fit(s, "ggx")
-    multi = fitting.fit(s, "ggx", starts=16, seed=0)
+    single = fitting.fit(s, "ggx", search_mode="guess")
+    multi = fitting.fit(s, "ggx", starts=16, seed=0, search_mode="guess")
+    default = fitting.fit(s, "ggx")
     assert single.loss > 1e-3  # stuck: noise-free data, yet a large residual
-    assert multi.loss < 1e-20
+    assert multi.loss < 1e-20 and default.loss < 1e-20
     np.testing.assert_allclose(multi.x, flat_truth("ggx", truth, 1), rtol=1e-6)
-    assert len(multi.extra["start_costs"]) == 16
+    np.testing.assert_allclose(default.x, flat_truth("ggx", truth, 1), rtol=1e-6)
+    assert len(multi.start_costs) == 16
 
 
 @pytest.mark.parametrize("loss", list(fitting.LOSSES))
 def test_loss_gradient_matches_finite_differences(loss):
     s = _synthetic("ggx", {"kd": 0.2, "f0": 0.3, "alpha_x": 0.2, "alpha_y": 0.4}, n=300, noise=0.05)
-    spec = fitting.Spec(brdffit.get_model("ggx"), 1, loss, 0.5)
-    d = {k: jnp.asarray(v) for k, v in fitting.prepare_data(s, loss).items()}
+    spec = fitting.Spec(brdffit.get_model("ggx"), 1, loss)
+    d = {k: jnp.asarray(v) for k, v in fitting.prepare_data(s, loss, loss_scale=0.5).items()}
 
     def cost(x):
         r = fitting.residuals(spec, x, d)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import brdffit
 from brdffit import io as bio
 from brdffit.atomic import atomic_path, atomic_write, write_text
 from brdffit.errors import BrdfError
@@ -30,7 +31,7 @@ BAD_FILES = {
     "nan.csv": ["line 5, column 'value'", "not a finite number"],  # line 5: a comment and a blank line precede
     "inf.csv": ["line 3, column 'value'", "inf is not a finite number"],
     "theta_out_of_range.csv": ["line 3, column 'theta_o'", "theta 200 is out of range"],
-    "radians_in_degrees.csv": ["column 'theta_o'", "look like radians", "--radians"],
+    "radians_in_degrees.csv": ["column 'theta_o'", "look like radians", "radians=True"],
     "below_horizon.csv": ["line 4, column 'theta_o'", "below the horizon"],
     "sigma_not_positive.csv": ["line 3, column 'sigma'", "sigma must be positive"],
     "merl_wrong_size.binary": ["812 bytes, expected 34992012"],
@@ -269,13 +270,23 @@ def test_write_merl_bins_scattered_samples(tmp_path):
 
 
 def test_check_enough_samples():
+    from brdffit.fitting import check_enough_samples
+
     s = _random_set(np.random.default_rng(5), 2, channels=("value",))
-    assert bio.check_enough_samples(s, "lambert") == 2
+    assert check_enough_samples(s, brdffit.get_model("lambert")) == 2
     with pytest.raises(BrdfError, match=r"2 values \(2 samples x 1 channels\) are too few for the 3 parameters "
                                         r"of 'cook_torrance' \(need at least 4\)"):
-        bio.check_enough_samples(s, "cook_torrance")
-    with pytest.raises(BrdfError, match="too few for the 9 parameters of 'x'"):
-        bio.check_enough_samples(s, "x", 9)
+        check_enough_samples(s, brdffit.get_model("cook_torrance"))
+    with pytest.raises(BrdfError, match="too few for the 9 parameters of 'lambert'"):
+        check_enough_samples(s, brdffit.get_model("lambert"), 9)
+
+
+def test_cli_names_its_own_flags_in_hints(tmp_path):
+    """The library suggests the option radians=True; the command line says --radians."""
+    from conftest import run_cli
+
+    r = run_cli("fit", BAD / "radians_in_degrees.csv", "--model", "lambert")
+    assert r.returncode == 2 and "--radians" in r.stderr and "radians=True" not in r.stderr
 
 
 # --- atomic writes ------------------------------------------------------------------

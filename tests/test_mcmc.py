@@ -29,12 +29,12 @@ def one():
 
 def test_posterior_near_truth_and_gauss_newton(one):
     s, r, post = one
-    p = post["posterior"]
+    p = post.summary
     for name, truth in (("albedo", 0.5), ("sigma", 0.5)):
         assert abs(p[name]["mean"] - truth) < 4 * p[name]["std"]
         assert p[name]["std"] == pytest.approx(r.stderr[name], rel=0.3)
         assert p[name]["q2.5"] < p[name]["q16"] < p[name]["q50"] < p[name]["q84"] < p[name]["q97.5"]
-    m = post["mcmc"]
+    m = post.mcmc
     assert 0.2 < m["acceptance_fraction"] < 0.9
     assert len(m["autocorr_time"]) == 2 and m["walkers"] == 10 and m["steps"] == 800
     assert m["long_enough"] == (800 >= 50 * max(m["autocorr_time"]))
@@ -45,21 +45,21 @@ def test_posterior_near_truth_and_gauss_newton(one):
 def test_same_seed_same_chain(one):
     s, r, post = one
     again = mcmc.sample(s, r, walkers=10, steps=800, seed=3, progress=False)
-    assert again["posterior"] == post["posterior"]
+    assert again.summary == post.summary
 
 
 def test_noise_scale_student_and_no_sigma():
     s = _oren(11, n=200)
     r = fitting.fit(s, "oren_nayar")
     post = mcmc.sample(s, r, walkers=12, steps=400, seed=0, noise_scale=True, progress=False)
-    assert post["posterior"]["noise_scale"]["mean"] == pytest.approx(1.0, abs=0.25)  # the stated sigma is right
+    assert post.summary["noise_scale"]["mean"] == pytest.approx(1.0, abs=0.25)  # the stated sigma is right
     st = mcmc.sample(s, r, walkers=10, steps=300, seed=0, likelihood="student", progress=False,
                      priors={"sigma": "loguniform"})
-    assert abs(st["posterior"]["albedo"]["mean"] - 0.5) < 0.02
+    assert abs(st.summary["albedo"]["mean"] - 0.5) < 0.02
     bare = type(s)(s.wi, s.wo, s.values)  # no sigma: the fit's residual scale sets the likelihood's
     rb = fitting.fit(bare, "oren_nayar")
     pb = mcmc.sample(bare, rb, walkers=10, steps=400, seed=0, progress=False)
-    assert pb["posterior"]["albedo"]["std"] == pytest.approx(rb.stderr["albedo"], rel=0.35)
+    assert pb.summary["albedo"]["std"] == pytest.approx(rb.stderr["albedo"], rel=0.35)
 
 
 def test_coverage():
@@ -67,7 +67,7 @@ def test_coverage():
     hit68 = hit95 = total = 0
     sets = [_oren(100 + k, n=100) for k in range(20)]
     for s, r in zip(sets, fitting.fit_batch(sets, "oren_nayar", progress=False)):
-        p = mcmc.sample(s, r, walkers=8, steps=300, seed=1, progress=False)["posterior"]
+        p = mcmc.sample(s, r, walkers=8, steps=300, seed=1, progress=False).summary
         for name in ("albedo", "sigma"):
             q = p[name]
             hit68 += q["q16"] <= 0.5 <= q["q84"]
@@ -110,7 +110,7 @@ def test_cli_bad_walkers(tmp_path):
 
 
 def test_cli_fit_mcmc_and_plots(tmp_path, capsys):
-    from cli.main import main
+    from brdffit.cli.main import main
 
     f = tmp_path / "s.csv"
     s, _ = synth.generate("oren_nayar", {"albedo": 0.5, "sigma": 0.5}, "inplane", seed=0, noise=NOISE,
@@ -120,7 +120,7 @@ def test_cli_fit_mcmc_and_plots(tmp_path, capsys):
     assert main(["fit", str(f), "--model", "oren_nayar", "--mcmc", "--steps", "300", "-q", "-o", str(out)]) == 0
     js = json.loads(out.read_text())
     assert {"posterior", "mcmc", "chain", "source"} <= set(js)
-    assert os.path.exists(js["chain"])
+    assert os.path.exists(out.parent / js["chain"])  # beside the fit file, named relative to it
     assert "posterior (MCMC)" in capsys.readouterr().out
     for kind in ("corner", "trace", "slices"):
         png = tmp_path / f"{kind}.png"

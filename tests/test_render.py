@@ -346,25 +346,28 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
 
 
 def test_fit_files_channels_and_errors(tmp_path):
-    from brdffit.render import load_fit
+    from brdffit.results import load_fit
 
-    grey = load_fit({"model": "lambert", "params": {"albedo": [0.4]}, "channels": ["value"]})
+    grey = load_fit({"model": "lambert", "params": {"albedo": [0.4]}, "channels": ["value"]}).entries
     assert grey[0].channels == ("value",)
     f = brdffit.render.render_fit({"model": "lambert", "params": {"albedo": [0.4]}, "channels": ["y"]}, size=SIZE,
                                   lights=[PointLight((1.0, 2.0, 3.0))])
     assert np.array_equal(f.rgb[..., 0], f.rgb[..., 1]) and np.array_equal(f.rgb[..., 0], f.rgb[..., 2])
-    two = {"fits": [{"model": "lambert", "params": {"albedo": 0.5}}, {"model": "phong", "label": "shiny"}]}
-    assert [e.label for e in load_fit(two, every=True)] == ["lambert", "shiny"]
-    with pytest.raises(BrdfError, match="--compare"):
-        load_fit(two)
+    two = {"fits": [{"model": "lambert", "params": {"albedo": 0.5}},
+                    {"model": "phong", "label": "shiny", "params": {"kd": 0.5, "ks": 1.0, "exponent": 32}}]}
+    assert [e.label for e in load_fit(two).entries] == ["lambert", "shiny"]
+    with pytest.raises(BrdfError, match="side by side"):
+        load_fit(two).best
     # as `brdffit fit --model a,b` writes it: the best fit at the top level, all of them under 'fits'
     best = {"model": "lambert", "params": {"albedo": [0.5, 0.4, 0.3]}, "channels": ["r", "g", "b"], "rmse": 0.1}
-    written = {**best, "fits": [best, {"model": "phong", "params": {"kd": [0.1, 0.2, 0.3], "ks": 1.0},
+    written = {**best, "fits": [best, {"model": "phong", "params": {"kd": [0.1, 0.2, 0.3], "ks": 1.0,
+                                                                    "exponent": 32.0},
                                        "channels": ["r", "g", "b"]}], "best": "lambert"}
-    assert [e.model.name for e in load_fit(written)] == ["lambert"]
-    assert [e.model.name for e in load_fit(written, every=True)] == ["lambert", "phong"]
+    assert load_fit(written).best.model.name == "lambert"
+    assert [e.model.name for e in load_fit(written).entries] == ["lambert", "phong"]
     with pytest.raises(BrdfError, match="2 channels"):
-        load_fit({"model": "lambert", "params": {"albedo": [0.4, 0.5]}, "channels": ["a", "b"]})
+        brdffit.render.render_fit({"model": "lambert", "params": {"albedo": [0.4, 0.5]}, "channels": ["a", "b"]},
+                                  size=SIZE)
     with pytest.raises(BrdfError, match="3 values for 1 channels"):
         load_fit({"model": "lambert", "params": {"albedo": [0.4, 0.5, 0.6]}, "channels": ["v"]})
     with pytest.raises(BrdfError, match="outside its bounds"):
@@ -378,13 +381,13 @@ def test_fit_files_channels_and_errors(tmp_path):
 # --- the CLI ---------------------------------------------------------------------------------
 def cli(*args):
     """The CLI in a fresh interpreter (slow: a JAX import each), for what only a real run shows."""
-    return subprocess.run([sys.executable, "-m", "cli.main", "render", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "brdffit.cli.main", "render", *map(str, args)], capture_output=True,
                           text=True, cwd=REPO, timeout=300)
 
 
 def cli_here(capsys, *args):
     """The CLI in this process: (exit status, stdout, stderr)."""
-    from cli.main import main
+    from brdffit.cli.main import main
 
     try:
         rc = main(["render", *map(str, args)])

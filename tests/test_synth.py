@@ -141,7 +141,7 @@ def test_same_seed_same_samples_other_seed_not():
 
 # --- the CLI ------------------------------------------------------------------------------------
 def _cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "cli.main", "generate", *args], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "brdffit.cli.main", "generate", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=120)
 
 

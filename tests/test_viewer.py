@@ -172,7 +172,7 @@ def test_saved_fit_renders_to_the_same_pixels_through_the_cli(tmp_path):
     args = saved["view"]["cli"][2:]
     out_png, out_exr = tmp_path / "cli.png", tmp_path / "cli.exr"
     args[args.index("-o") + 1], args[args.index("--exr") + 1] = str(out_png), str(out_exr)
-    res = subprocess.run([sys.executable, "-m", "cli.main", "render", *args], capture_output=True, text=True,
+    res = subprocess.run([sys.executable, "-m", "brdffit.cli.main", "render", *args], capture_output=True, text=True,
                          cwd=REPO, timeout=300)
     assert res.returncode == 0, res.stderr
     from PIL import Image
@@ -200,9 +200,12 @@ def test_measured_points_and_slice_plot(tmp_path):
 
 
 def test_posterior_draws_replace_the_parameters(tmp_path):
+    from brdffit.results import Chain
+
     chain = tmp_path / "chain.npz"
     flat = np.array([[0.2, 0.3, 0.4, 0.05, 0.05, 0.05, 0.5], [0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.25]])
-    np.savez(chain, flat=flat)
+    labels = brdffit.Layout(brdffit.get_model("cook_torrance"), 3).labels
+    Chain(flat[:, None, :], np.zeros((2, 1)), labels, flat[0], 0, 1).save(chain)
     v = viewer({**FIT, "chain": str(chain)}, size=(32, 32), plot=False)
     s = v.controls["sample"]
     assert s.max == 2

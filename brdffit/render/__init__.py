@@ -22,11 +22,12 @@ import types
 
 from ._compile import TRACES, compile_count
 from .gbuffer import TARGETS, GBuffer, Needs, geometry_pass, slots
-from .image import gbuffer_images, read_exr, tonemap, write_exr, write_png
-from .renderer import Comparison, FitEntry, Renderer, compare, load_fit, render, render_fit
+from ..results import FitEntry
+from .image import read_exr, tonemap, write_exr, write_png
+from .renderer import Comparison, Renderer, compare, render, render_fit
 from .scene import (Camera, DirectionalLight, Mesh, Object, Plane, PointLight, Scene, Sphere, Texture, Transform,
                     as_scene, builtin_scene, default_lights, load_obj, load_texture, parse_obj, write_obj)
-from .shade import Frame, lighting_pass, prepare_params
+from .shade import Frame, gbuffer_images, lighting_pass, prepare_params
 
 # `brdffit.render` is this package once imported, and the function `render` when reached first through
 # brdffit's lazy attribute hook; both spellings, brdffit.render(...) and brdffit.render.render(...), work
@@ -45,6 +46,6 @@ __all__ = [
     "Camera", "Comparison", "DirectionalLight", "FitEntry", "Frame", "GBuffer", "Mesh", "Needs", "Object", "Plane",
     "PointLight", "Renderer", "Scene", "Sphere", "TARGETS", "TRACES", "Texture", "Transform", "as_scene",
     "builtin_scene", "compare", "compile_count", "default_lights", "gbuffer_images", "geometry_pass",
-    "lighting_pass", "load_fit", "load_obj", "load_texture", "parse_obj", "prepare_params", "read_exr", "render",
+    "lighting_pass", "load_obj", "load_texture", "parse_obj", "prepare_params", "read_exr", "render",
     "render_fit", "slots", "tonemap", "write_exr", "write_obj", "write_png",
 ]

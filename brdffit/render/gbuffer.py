@@ -49,11 +49,6 @@ TARGETS: dict[str, tuple[str, ...]] = {
     "bitangent": ("bx", "by", "bz"),
 }
 
-_DIFFUSE = {"albedo", "kd", "rd"}
-_SPECULAR = {"ks", "f0", "rs"}
-_ROUGHNESS = {"roughness", "alpha", "alpha_x", "alpha_y", "sigma"}
-
-
 @dataclasses.dataclass(frozen=True)
 class Slots:
     """Which parameters of a model the texture targets scale (names, possibly ``lobe.name``)."""
@@ -65,22 +60,19 @@ class Slots:
 
 @functools.lru_cache(maxsize=None)
 def _slots_by_params(params) -> Slots:
-    def base(s):
-        return s.name.rsplit(".", 1)[-1]
-
     return Slots(
-        diffuse=tuple(s.name for s in params if s.per_channel and (s.diffuse or base(s) in _DIFFUSE)),
-        specular=tuple(s.name for s in params if s.per_channel and base(s) in _SPECULAR),
-        roughness=tuple(s.name for s in params if not s.per_channel and base(s) in _ROUGHNESS),
+        diffuse=tuple(s.name for s in params if s.per_channel and s.role == "diffuse"),
+        specular=tuple(s.name for s in params if s.per_channel and s.role == "specular"),
+        roughness=tuple(s.name for s in params if not s.per_channel and s.role == "roughness"),
     )
 
 
 def slots(model: Model) -> Slots:
-    """Diffuse colour (kd, albedo, rd), specular colour (ks, f0, rs) and roughness-like
-    (roughness, alpha, alpha_x, alpha_y, sigma) parameters of ``model``.
+    """The parameters the texture targets scale, by their declared role: diffuse colour (kd, albedo,
+    rd), specular colour (ks, f0, rs) and roughness (roughness, alpha, alpha_x, alpha_y, sigma).
 
-    Lobe exponents (Phong's exponent, Ashikhmin-Shirley's nu, nv) are not
-    roughness-like: a roughness map leaves those models unchanged.
+    Lobe exponents (Phong's exponent, Ashikhmin-Shirley's nu, nv) have the role
+    ``exponent``, not ``roughness``: a roughness map leaves those models unchanged.
     """
     return _slots_by_params(model.params)
 

@@ -157,36 +157,3 @@ def label_strip(labels: Sequence[str], width: int, gap: int, height: int = 0) ->
         x = k * (width + gap) + max(0, (width - (box[2] - box[0])) // 2) - box[0]
         draw.text((x, y), text, fill=(235, 235, 235), font=font)
     return np.asarray(strip)
-
-
-def gbuffer_images(gbuffer, model=None, params=None) -> dict[str, np.ndarray]:
-    """Each G-buffer target as a displayable uint8 image, like the thesis's G-buffer figure.
-
-    Directions map [-1, 1] to [0, 255]; positions are scaled to the covered box;
-    colour, specular and roughness show the material values the lighting pass
-    reads (the map times the model's parameter, where ``model`` is given).
-    """
-    from .gbuffer import slots
-    from .shade import prepare_params
-
-    mask = gbuffer.mask
-    sl = slots(model) if model is not None else None
-    p = prepare_params(model, params) if model is not None else {}
-    out = {}
-    for name in gbuffer.targets:
-        a = np.asarray(gbuffer.target(name), np.float64)
-        if name in ("normal", "tangent", "bitangent"):
-            y = 0.5 * a + 0.5
-        elif name == "position":
-            lo = a[mask].min(axis=0) if mask.any() else np.zeros(3)
-            hi = a[mask].max(axis=0) if mask.any() else np.ones(3)
-            y = (a - lo) / np.where(hi > lo, hi - lo, 1.0)
-        else:
-            names = {"colour": sl.diffuse, "specular": sl.specular, "roughness": sl.roughness}[name] if sl else ()
-            scale = sum((p[n] for n in names), np.zeros(3) if name != "roughness" else 0.0) if names else 1.0
-            y = a * scale
-            y = np.asarray(encode_srgb(jnp.clip(y, 0, 1))) if name != "roughness" else y
-        y = np.where(mask[..., None] if y.ndim == 3 else mask, np.clip(y, 0.0, 1.0), 0.0)
-        out[name] = np.round(y * 255).astype(np.uint8)
-    out["mask"] = (mask * 255).astype(np.uint8)
-    return out

@@ -1,9 +1,11 @@
-"""The renderer's front: a caching :class:`Renderer`, :func:`render`, fit files and side-by-side comparisons."""
+"""The renderer's front: a caching :class:`Renderer`, :func:`render`, fitted materials and side-by-side comparisons.
+
+Fit files are read by :func:`brdffit.results.load_fit` (the one reader).
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from typing import Any, Mapping, Sequence
@@ -12,11 +14,12 @@ import numpy as np
 
 from ..errors import BrdfError
 from ..models import Model, get_model
+from ..results import FitEntry, load_fit, material
 from ._compile import compile_count
 from .gbuffer import GBuffer, Needs, _as_needs, check_size, geometry_pass
 from .image import label_strip, side_by_side, tonemap, write_exr, write_png
 from .scene import Camera, Light, as_scene
-from .shade import CHANNELS, Frame, lighting_pass, prepare_params
+from .shade import Frame, lighting_pass
 
 
 class Renderer:
@@ -36,10 +39,15 @@ class Renderer:
     """
 
     def __init__(self, scene: Any = "sphere", camera: Camera | None = None, size=(512, 512), *,
-                 needs: Needs | str | None = None, dtype=np.float32):
+                 needs: Needs | str | None = None, dtype=np.float32, panels: int = 1, max_memory=None):
+        from ..resources import check, render_bytes
+
         self.scene = as_scene(scene)
         self.camera = camera or Camera()
         self.size = check_size(size)
+        w, h = self.size
+        check(render_bytes(w, h, panels), f"a {w}x{h} render" + (f" of {panels} panels" if panels > 1 else ""),
+              "size", max_memory)
         self.dtype = dtype
         self._fixed = _as_needs(needs, self.scene) if needs is not None else None
         self._gbuffer: GBuffer | None = None
@@ -135,86 +143,6 @@ def render(model: Model | str, params: Mapping | None = None, scene: Any = "sphe
     return lighting_pass(gb, model, params, lights, ambient, background)
 
 
-# --- fit files -------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class FitEntry:
-    """One fitted material: model, its parameters (validated), channel names and a label."""
-
-    model: Model
-    params: Mapping[str, Any]
-    channels: tuple[str, ...] = ("r", "g", "b")
-    label: str = ""
-
-
-def _entry(d: Mapping, src: str, default_channels) -> FitEntry:
-    if not isinstance(d, Mapping) or "model" not in d:
-        raise BrdfError(f"{src}: a fit needs a 'model' (or a list of fits under 'fits')")
-    try:
-        model = get_model(str(d["model"]))
-        params = d.get("params", {})
-        if not isinstance(params, Mapping):
-            raise BrdfError("'params' must be an object of NAME: number or list")
-        channels = d.get("channels", default_channels)
-        lens = {len(v) for v in params.values() if isinstance(v, (list, tuple))}
-        if channels is None:
-            channels = ("value",) if not lens or lens == {1} else tuple("rgb") if lens == {3} else \
-                tuple(str(k) for k in range(max(lens)))
-        if isinstance(channels, str) or not all(isinstance(c, str) for c in channels):
-            raise BrdfError("'channels' must be a list of names")
-        channels = tuple(channels)
-        if len(channels) not in (1, CHANNELS):
-            raise BrdfError(f"{len(channels)} channels ({', '.join(channels)}): the renderer draws 1 (grey) "
-                            "or 3 (RGB)")
-        for name, v in params.items():
-            if isinstance(v, (list, tuple)) and len(v) != len(channels):
-                raise BrdfError(f"parameter '{name}' has {len(v)} values for {len(channels)} channels")
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) or (
-                    isinstance(v, (list, tuple)) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                         for x in v))):
-                raise BrdfError(f"parameter '{name}': expected a number or a list of numbers")
-        prepare_params(model, params, np.float64)  # names, bounds, channel counts
-    except BrdfError as e:
-        raise BrdfError(f"{src}: {e}") from None
-    return FitEntry(model, dict(params), channels, str(d.get("label") or model.name))
-
-
-def load_fit(fit: str | os.PathLike | Mapping, *, every: bool = False) -> list[FitEntry]:
-    """The fitted material(s) in a fit file, or in an already parsed dict.
-
-    ``brdffit fit`` writes one fit at the top level; fitting several models
-    also lists them all under ``fits``, the top level being the best.  With
-    ``every=False`` the result is the top-level fit alone; with ``every=True``
-    every fit under ``fits`` (or the top-level one where there is no list).
-    """
-    if isinstance(fit, Mapping):
-        src, data = "fit", fit
-    else:
-        src = os.fspath(fit)
-        try:
-            with open(src, encoding="utf-8") as fh:
-                data = json.load(fh)
-        except FileNotFoundError:
-            raise BrdfError(f"{src}: no such fit file") from None
-        except IsADirectoryError:
-            raise BrdfError(f"{src}: is a directory, not a fit file") from None
-        except json.JSONDecodeError as e:
-            raise BrdfError(f"{src}:{e.lineno}: not valid JSON ({e.msg})") from None
-        except UnicodeDecodeError:
-            raise BrdfError(f"{src}: not a text file (fit files are JSON)") from None
-    if not isinstance(data, Mapping):
-        raise BrdfError(f"{src}: a fit file holds a JSON object")
-    fits = data.get("fits")
-    if fits is not None and (not isinstance(fits, list) or not fits):
-        raise BrdfError(f"{src}: 'fits' must be a non-empty list")
-    if every and fits:
-        return [_entry(d, f"{src}: fits[{k}]", data.get("channels")) for k, d in enumerate(fits)]
-    if "model" not in data and fits:
-        if len(fits) == 1:
-            return [_entry(fits[0], f"{src}: fits[0]", data.get("channels"))]
-        raise BrdfError(f"{src}: holds {len(fits)} fits and no top-level one: compare them (--compare)")
-    return [_entry(data, src, None)]
-
-
 def render_fit(fit: str | os.PathLike | Mapping | FitEntry, scene: Any = "sphere", camera: Camera | None = None,
                size=(512, 512), lights: Sequence[Light] | None = None, ambient=0.0, background=(0.0, 0.0, 0.0),
                *, index: int | None = None, renderer: Renderer | None = None) -> Frame:
@@ -222,9 +150,9 @@ def render_fit(fit: str | os.PathLike | Mapping | FitEntry, scene: Any = "sphere
     if isinstance(fit, FitEntry):
         e = fit
     elif index is None:
-        e = load_fit(fit)[0]
+        e = load_fit(fit).best
     else:
-        entries = load_fit(fit, every=True)
+        entries = load_fit(fit).entries
         if not -len(entries) <= index < len(entries):
             raise BrdfError(f"fit index {index} out of range (the fit holds {len(entries)})")
         e = entries[index]
@@ -266,17 +194,13 @@ def compare(entries: Sequence, scene: Any = "sphere", camera: Camera | None = No
     for e in entries:
         if isinstance(e, FitEntry):
             items.append(e)
-        elif isinstance(e, (str, os.PathLike)) and os.fspath(e).lower().endswith(".json"):
-            items.extend(load_fit(e, every=True))
-        elif isinstance(e, Mapping):
-            items.extend(load_fit(e, every=True))
+        elif isinstance(e, (str, os.PathLike)) and os.fspath(e).lower().endswith(".json") or isinstance(e, Mapping):
+            items.extend(load_fit(e).entries)
         elif isinstance(e, (str, Model)):
-            m = get_model(e)
-            items.append(FitEntry(m, {}, label=m.name))
+            items.append(material(e, {}, complete=False))
         else:
             m, p = e
-            m = get_model(m)
-            items.append(FitEntry(m, dict(p), label=m.name))
+            items.append(material(m, dict(p), complete=False))
     if not items:
         raise BrdfError("nothing to compare")
     scene = as_scene(scene)

@@ -248,12 +248,6 @@ class Mesh:
             self._cache["tangents"] = vertex_tangents(self.vertices, self.faces, self.normals, self.uvs)
         return self._cache["tangents"]
 
-    @classmethod
-    def from_trimesh(cls, tm, name: str = "mesh") -> "Mesh":
-        uv = getattr(getattr(tm, "visual", None), "uv", None)
-        return cls(np.asarray(tm.vertices), np.asarray(tm.faces), np.asarray(tm.vertex_normals),
-                   None if uv is None else np.asarray(uv), name=name)
-
 
 Shape = Union[Sphere, Plane, Mesh]
 
@@ -498,7 +492,7 @@ _OBJ_FIRST_FACE = re.compile(r"(?m)^[ \t]*f[ \t]")
 _OBJ_ANY_VERTEX = re.compile(r"(?m)^[ \t]*v[tn]?[ \t]")
 
 
-def _obj_fast(text: str, name: str):
+def _obj_fast(text: str):
     """Vectorized parse of the usual file: all v/vt/vn before the faces, every corner written alike.
 
     Anything else raises ``_Irregular``, and the line-by-line parser takes over.
@@ -567,7 +561,7 @@ def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
     line by line, which names the first bad line.
     """
     try:
-        pv, tv, nv, c, tris = _obj_fast(text, name)
+        pv, tv, nv, c, tris = _obj_fast(text)
     except _Irregular:
         pv, tv, nv, c, tris = _obj_slow(text, name)
     if not len(tris):

@@ -41,8 +41,9 @@ from ..errors import BrdfError
 from ..models import Model, as_param_arrays, get_model
 from ._compile import counted
 from .gbuffer import GBuffer, slots
+from .image import encode_srgb, tonemap, write_exr, write_png
 from .raster import TILE, tile_grid
-from .scene import DirectionalLight, Light, PointLight
+from .scene import DirectionalLight, Light, PointLight, default_lights
 
 #: colour channels of every rendered image
 CHANNELS = 3
@@ -232,18 +233,12 @@ class Frame:
         return np.stack([np.asarray(p) for p in self.planes], axis=-1)
 
     def srgb8(self, exposure: float = 0.0, tone: str = "reinhard") -> np.ndarray:
-        from .image import tonemap
-
         return tonemap(self.planes, exposure, tone)
 
     def save_png(self, path, exposure: float = 0.0, tone: str = "reinhard") -> None:
-        from .image import write_png
-
         write_png(path, self.srgb8(exposure, tone))
 
     def save_exr(self, path, half: bool = False) -> None:
-        from .image import write_exr
-
         write_exr(path, self.planes, half=half)
 
 
@@ -256,8 +251,6 @@ def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None =
     cached G-buffer costs one pass.  ``lights`` defaults to
     :func:`~brdffit.render.scene.default_lights`.
     """
-    from .scene import default_lights
-
     model = _static_model(get_model(model))
     if model.anisotropic and "tx" not in gbuffer.planes:
         raise BrdfError(f"model '{model.name}' is anisotropic: the G-buffer needs tangents "
@@ -272,3 +265,33 @@ def lighting_pass(gbuffer: GBuffer, model: Model | str, params: Mapping | None =
                     jnp.asarray(check_colour(background, "background"), dtype), jnp.asarray(gbuffer.tiles),
                     model=model, size=tuple(gbuffer.size))
     return Frame(planes, gbuffer, n_active)
+
+
+def gbuffer_images(gbuffer, model=None, params=None) -> dict[str, np.ndarray]:
+    """Each G-buffer target as a displayable uint8 image, like the thesis's G-buffer figure.
+
+    Directions map [-1, 1] to [0, 255]; positions are scaled to the covered box;
+    colour, specular and roughness show the material values the lighting pass
+    reads (the map times the model's parameter, where ``model`` is given).
+    """
+    mask = gbuffer.mask
+    sl = slots(model) if model is not None else None
+    p = prepare_params(model, params) if model is not None else {}
+    out = {}
+    for name in gbuffer.targets:
+        a = np.asarray(gbuffer.target(name), np.float64)
+        if name in ("normal", "tangent", "bitangent"):
+            y = 0.5 * a + 0.5
+        elif name == "position":
+            lo = a[mask].min(axis=0) if mask.any() else np.zeros(3)
+            hi = a[mask].max(axis=0) if mask.any() else np.ones(3)
+            y = (a - lo) / np.where(hi > lo, hi - lo, 1.0)
+        else:
+            names = {"colour": sl.diffuse, "specular": sl.specular, "roughness": sl.roughness}[name] if sl else ()
+            scale = sum((p[n] for n in names), np.zeros(3) if name != "roughness" else 0.0) if names else 1.0
+            y = a * scale
+            y = np.asarray(encode_srgb(jnp.clip(y, 0, 1))) if name != "roughness" else y
+        y = np.where(mask[..., None] if y.ndim == 3 else mask, np.clip(y, 0.0, 1.0), 0.0)
+        out[name] = np.round(y * 255).astype(np.uint8)
+    out["mask"] = (mask * 255).astype(np.uint8)
+    return out

@@ -1,9 +1,9 @@
 """Thin adapters to the optimizers of the stack: optimistix, jaxopt, nlopt, scipy.
 
-Each takes the fit's :class:`~brdffit.fitting.Spec`, a start vector and the
-data, and returns ``(x, cost, iterations, status)`` with status > 0 when the
-backend reports success; :func:`brdffit.fitting.fit` builds the common
-result.  Jitted pieces are cached per spec, so repeated fits do not recompile.
+Each takes the fit's :class:`~.problem.Spec`, a start vector and the data,
+and returns the same :class:`~.solution.Solution` as brdffit's own solvers,
+its native status mapped into :class:`~.solution.RESULTS` here, once.  Jitted
+pieces are cached per spec, so repeated fits do not recompile.
 """
 
 from __future__ import annotations
@@ -14,7 +14,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .fitting import Spec, residuals
+from .problem import Spec, residuals
+from .solution import RESULTS, Solution
+
+OPTIMIZERS = {
+    "optimistix-lm": "optimistix.LevenbergMarquardt (bounds by a sine transform)",
+    "optimistix-dogleg": "optimistix.Dogleg (bounds by a sine transform)",
+    "optimistix-gn": "optimistix.GaussNewton (bounds by a sine transform)",
+    "optimistix-bfgs": "optimistix.BFGS on the cost (bounds by a sine transform)",
+    "jaxopt-lbfgsb": "jaxopt.LBFGSB with native box bounds",
+    "nlopt-lbfgs": "nlopt LD_LBFGS", "nlopt-slsqp": "nlopt LD_SLSQP", "nlopt-bobyqa": "nlopt LN_BOBYQA",
+    "nlopt-crs2": "nlopt GN_CRS2_LM global search + LD_LBFGS polish",
+    "nlopt-isres": "nlopt GN_ISRES global search + LD_LBFGS polish",
+    "nlopt-mlsl": "nlopt G_MLSL_LDS with LD_LBFGS local searches",
+    "nlopt-direct": "nlopt GN_DIRECT_L global search + LD_LBFGS polish",
+    "scipy-trf": "scipy.optimize.least_squares (trf) with JAX residual and Jacobian",
+}
 
 
 # --- bounds for unconstrained solvers: the sine transform (MINUIT; James and Roos 1975) ---------
@@ -48,7 +63,9 @@ def _optimistix(spec: Spec, name: str, max_steps: int):
         x = to_box(sol.value, lo, hi)
         r = residuals(spec, x, d)
         ok = sol.result == optx.RESULTS.successful
-        return x, 0.5 * r @ r, sol.stats["num_steps"], jnp.where(ok, 1, 0)
+        steps_out = sol.stats["num_steps"] >= max_steps
+        result = jnp.where(ok, RESULTS.SUCCESSFUL, jnp.where(steps_out, RESULTS.MAX_STEPS, RESULTS.FAILED))
+        return Solution(x, 0.5 * r @ r, sol.stats["num_steps"], result)
 
     return jax.jit(run)
 
@@ -72,7 +89,8 @@ def _jaxopt(spec: Spec, max_steps: int):
     def run(x0, d):
         # jaxopt does not move an out-of-bounds start into the box: clip it
         params, state = solver.run(jnp.clip(x0, lo, hi), bounds=(lo, hi), d=d)
-        return params, cost(params, d) * d["y"].size, state.iter_num, jnp.where(state.iter_num < max_steps, 1, 0)
+        result = jnp.where(state.iter_num < max_steps, RESULTS.SUCCESSFUL, RESULTS.MAX_STEPS)
+        return Solution(params, cost(params, d) * d["y"].size, state.iter_num, result)
 
     return jax.jit(run)
 
@@ -131,7 +149,10 @@ def _nlopt(method: str, spec: Spec, x0, d, max_steps: int):
         x, v, code = run("LD_LBFGS", x, 5 * max_steps)  # local polish of the global search
     else:
         x, v, code = run(name, x0, 5 * max_steps)
-    return np.asarray(x), float(v) * d["y"].size, count[0], 1 if code > 0 else 0
+    # nlopt: 1 success, 2 stopval, 3 ftol, 4 xtol reached; 5 maxeval, 6 maxtime; negative: failure
+    result = {3: RESULTS.FTOL, 4: RESULTS.XTOL, 5: RESULTS.MAX_STEPS}.get(
+        code, RESULTS.SUCCESSFUL if code > 0 else RESULTS.FAILED)
+    return Solution(np.asarray(x), float(v) * d["y"].size, count[0], int(result))
 
 
 def _scipy(spec: Spec, x0, d, max_steps: int):
@@ -142,7 +163,10 @@ def _scipy(spec: Spec, x0, d, max_steps: int):
     sol = least_squares(lambda x: np.asarray(f(jnp.asarray(x), d)[0]), np.clip(x0, lo, hi),
                         jac=lambda x: np.asarray(f(jnp.asarray(x), d)[1]), bounds=(lo, hi), method="trf",
                         x_scale="jac", max_nfev=max_steps * 5)
-    return sol.x, float(sol.cost), int(sol.nfev), 1 if sol.status > 0 else 0
+    # scipy: 1 gtol, 2 ftol, 3 xtol, 4 ftol and xtol; 0 max_nfev; -1 failure
+    result = {0: RESULTS.MAX_STEPS, 1: RESULTS.GTOL, 2: RESULTS.FTOL, 3: RESULTS.XTOL, 4: RESULTS.FTOL}.get(
+        sol.status, RESULTS.FAILED)
+    return Solution(sol.x, float(sol.cost), int(sol.nfev), int(result))
 
 
 @functools.lru_cache(maxsize=None)
@@ -150,17 +174,16 @@ def _residual_and_jac(spec: Spec):
     return jax.jit(lambda x, d: (residuals(spec, x, d), jax.jacfwd(lambda z: residuals(spec, z, d))(x)))
 
 
-def run(method: str, spec: Spec, x0, d, max_steps: int):
-    """Run backend ``method`` from x0; returns (x, cost, iterations, status)."""
+def _host(sol: Solution) -> Solution:
+    return Solution(np.asarray(sol.x), float(sol.cost), int(sol.steps), int(sol.result))
+
+
+def run(method: str, spec: Spec, x0, d, max_steps: int) -> Solution:
+    """Run backend ``method`` (a key of :data:`OPTIMIZERS`) from x0."""
     if method.startswith("optimistix-"):
-        out = _optimistix(spec, method.split("-", 1)[1], max_steps)(jnp.asarray(x0), d)
-        x, c, n, s = (np.asarray(a) for a in out)
-        return x, float(c), int(n), int(s)
+        return _host(_optimistix(spec, method.split("-", 1)[1], max_steps)(jnp.asarray(x0), d))
     if method == "jaxopt-lbfgsb":
-        x, c, n, s = (np.asarray(a) for a in _jaxopt(spec, max_steps)(jnp.asarray(x0), d))
-        return x, float(c), int(n), int(s)
+        return _host(_jaxopt(spec, max_steps)(jnp.asarray(x0), d))
     if method in NLOPT_ALGORITHMS:
         return _nlopt(method, spec, np.asarray(x0, float), d, max_steps)
-    if method == "scipy-trf":
-        return _scipy(spec, np.asarray(x0, float), d, max_steps)
-    raise ValueError(method)
+    return _scipy(spec, np.asarray(x0, float), d, max_steps)

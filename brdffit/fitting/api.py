@@ -1,0 +1,271 @@
+"""The public entry points: :func:`fit`, :func:`compare` and :func:`fit_batch`, on one code path.
+
+Each validates its options once, builds the problem (:mod:`.problem`), runs a
+solver (:mod:`.solvers` or a backend) and turns the solution into a
+:class:`~brdffit.results.FitResult` (:func:`result_of`).  A batch is the same
+fit vmapped over data sets, with the same loss-scale rule.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import BrdfError, OptionError
+from ..models import Model, get_model
+from ..params import broadcast_channels
+from ..results import FitResult
+from ..samples import SampleSet
+from . import backends
+from .problem import LINEAR_LOSSES, Spec, bucket, check_enough_samples, check_loss, prepare_data
+from .search import FIRST, Outcome, search
+from .solution import RESULTS, Solution
+from .solvers import METHODS, scan_fn, solve_fn, summary_fn
+from .starts import design, from_unit, initial_guess, space_filling_starts
+from .uncertainty import identifiability_warnings, stderr_and_corr
+from .varpro import can_project, split
+
+OPTIMIZERS = {
+    "auto": "variable projection where the model allows it, else lm",
+    "varpro": "variable projection: exact bounded linear solve of the affine colour params + LM on the rest",
+    "lm": "brdffit's box-constrained Levenberg-Marquardt over all parameters (jitted)",
+    **backends.OPTIMIZERS,
+}
+#: a reduced chi-square above this, with sigmas, means the fit does not explain the data
+CHI2_LIMIT = 10.0
+
+
+# --- options, checked once ------------------------------------------------------------------------
+def whole(option: str, value, least: int = 1) -> int:
+    """``value`` as a whole number of at least ``least``, else an :class:`OptionError` naming ``option``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+        raise OptionError(option, f"{{option}} must be at least {least} (a whole number), not {value!r}")
+    return int(value)
+
+
+def _check_options(optimizer: str, loss: str, starts, max_steps) -> None:
+    check_loss(loss)
+    if optimizer not in OPTIMIZERS:
+        raise OptionError("optimizer", f"unknown optimizer '{optimizer}' (known: {', '.join(OPTIMIZERS)})")
+    whole("starts", starts)
+    whole("max_steps", max_steps)
+
+
+def check_memory(spec: Spec, n_samples: int, starts: int, sets: int, max_memory=None) -> None:
+    """Refuse a solve of ``starts`` starts on ``sets`` data sets that would not fit in memory (see resources)."""
+    from ..resources import check, fit_bytes
+
+    what = f"a fit of {n_samples:,} samples x {spec.n_channels} channels from {starts:,} starts" + (
+        f", {sets:,} sets at once" if sets > 1 else "")
+    check(fit_bytes(bucket(n_samples) * spec.n_channels, spec.layout.size, starts, sets), what,
+          "starts" if starts > FIRST else None, max_memory)
+
+
+def method_for(spec: Spec, optimizer: str) -> str:
+    """The solver ``optimizer`` means for this problem (``auto`` -> ``varpro`` or ``lm``).
+
+    ``auto`` projects where the basis is shared by all channels; with per-channel
+    parameters that are not affine (a conductor's eta and k) each channel has a
+    basis of its own, and LM over all parameters measured several times faster.
+    """
+    if optimizer == "auto":
+        return "varpro" if can_project(spec) and not split(spec).channel_theta else "lm"
+    if optimizer == "varpro" and not can_project(spec):
+        raise OptionError("optimizer", f"optimizer 'varpro' needs a model with affine colour parameters and loss "
+                                       f"wls or cosine ('{spec.model.name}' with loss '{spec.loss}' has not)")
+    return optimizer
+
+
+def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, seed: int) -> np.ndarray:
+    layout = spec.layout
+    if x0 is None:
+        return initial_guess(spec, samples, d_host, scan_fn(spec), seed)
+    full = broadcast_channels(spec.model, {**spec.model.defaults(), **x0}, spec.n_channels)
+    first = layout.flatten({k: np.asarray(v) for k, v in full.items()})
+    return np.clip(first, layout.lower, layout.upper)
+
+
+# --- solution -> result ---------------------------------------------------------------------------
+def result_of(spec: Spec, samples: SampleSet, x, summ: Mapping, steps: int, result: int, optimizer: str,
+              seconds: float, starts: int = 1, start_costs=(), batch: bool = False,
+              outcome: Outcome | None = None) -> FitResult:
+    """The :class:`FitResult` of a solution ``x`` and its uncertainty summary (host-side formatting only).
+
+    ``outcome`` is the search that found x, where one ran: a best cost that the
+    further starts found, and only one of them, is reported as a warning.
+    """
+    layout = spec.layout
+    x = np.asarray(x, float)
+    labels = layout.labels
+    sd, corr = stderr_and_corr(summ)
+    warns = identifiability_warnings(labels, summ, corr)
+    rss, n_used = float(summ["rss"]), int(summ["n_used"])
+    dof = max(n_used - len(x), 1)
+    code = RESULTS(int(result))
+    finite = math.isfinite(rss) and bool(np.all(np.isfinite(x)))
+    if not finite:
+        warns.append("the loss or a parameter is not finite: the data hold values the model cannot reach "
+                     "(check for huge or invalid values)")
+    explained = True
+    if samples.sigma is not None and spec.loss in LINEAR_LOSSES and finite and rss / dof > CHI2_LIMIT:
+        explained = False
+        warns.append(f"the fit does not explain the data within their sigmas (reduced chi-square {rss / dof:.3g}): "
+                     f"a false minimum, outliers (a robust loss: huber), a model that does not fit, or sigmas too "
+                     f"small")
+    if outcome is not None and outcome.escalated and outcome.found_by == 1 and len(outcome.costs) > 2 and \
+            outcome.cost < min(outcome.costs[:2]) * (1 - 1e-6):
+        warns.append(f"only one of {len(outcome.costs)} starts reached the best cost, and not one of the first: "
+                     f"the optimum may not be global (fit with more starts to check)")
+    p = len(x)
+    loglik = n_used * math.log(max(rss, 1e-300) / max(n_used, 1)) if finite else math.inf
+    return FitResult(
+        model=spec.model.name, params=layout.to_json(x), stderr=layout.to_json(sd), x=x, cov=np.asarray(summ["cov"]),
+        corr=corr, labels=labels, loss=rss / max(n_used, 1), rmse=float(summ["rmse"]), n_samples=samples.n,
+        n_residuals=n_used, optimizer=optimizer, loss_name=spec.loss, seconds=seconds,
+        converged=bool(code.converged and finite and explained), result=code.name, iterations=int(steps), message=code.message,
+        channels=samples.channels, at_bound=tuple(lab for lab, b in zip(labels, np.asarray(summ["at_bound"])) if b),
+        warnings=tuple(warns), aic=loglik + 2 * p, bic=loglik + p * math.log(max(n_used, 1)), starts=starts,
+        start_costs=tuple(float(c) for c in start_costs), batch=batch)
+
+
+def _best(sol: Solution) -> tuple[int, np.ndarray]:
+    costs = np.asarray(sol.cost, float)
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    return int(np.argmin(costs)), costs
+
+
+# --- the entry points -----------------------------------------------------------------------------
+SEARCHES = {"auto": "the global search: surrogate, grid, adaptive starts (fitting/search.py)",
+            "guess": "one data-driven start (a coarse scan), plus the multi-start design of 'starts'"}
+
+
+def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: str = "wls", starts: int = 1,
+        x0: Mapping | None = None, seed: int = 0, max_steps: int = 200, loss_scale: float | None = None,
+        use_weights: bool = True, search_mode: str = "auto", max_memory=None) -> FitResult:
+    """Fit ``model`` to ``samples``; returns a :class:`~brdffit.results.FitResult`.
+
+    By default a global search chooses the starts (:mod:`.search`: a surrogate
+    fit for conductors, a grid over the shape parameters, adaptive
+    multi-start); ``starts > 1`` adds a randomly shifted Halton design of
+    ``starts - 1`` starts over the parameter box, solved with them.  ``x0`` (a
+    parameter dict) replaces the search by that one start.  ``loss_scale`` is
+    the robust losses' scale (default: 1.345 sigma with sigmas, else from the
+    values' spread).  ``search_mode="guess"`` is the single data-driven start
+    of earlier versions (kept for the benchmark of alternatives).  The memory
+    the solve needs is estimated first and refused beyond what is free, or
+    beyond ``max_memory`` (bytes or ``"4G"``).
+    """
+    model = get_model(model)
+    _check_options(optimizer, loss, starts, max_steps)
+    if search_mode not in SEARCHES:
+        raise OptionError("search_mode", f"unknown search '{search_mode}' (known: {', '.join(SEARCHES)})")
+    check_enough_samples(samples, model)
+    spec = Spec(model, samples.n_channels, loss)
+    check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
+    method = method_for(spec, optimizer)
+    t0 = time.perf_counter()
+    d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
+    d = {k: jnp.asarray(v) for k, v in d_host.items()}
+    extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
+    if x0 is None and search_mode == "auto" and method in METHODS:
+        out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
+    else:
+        if x0 is None and search_mode == "auto":  # a backend: from the search's best candidate
+            first = search(spec, samples, d_host, d, seed, max_steps).x
+        else:
+            first = _start(spec, samples, d_host, x0, seed)
+        x_starts = first[None] if extra is None else np.concatenate([first[None], extra])
+        out = _solve_starts(spec, method, x_starts, d, max_steps)
+    summ = summary_fn(spec)(jnp.asarray(out.x), d, jnp.asarray(samples.sigma is not None))
+    seconds = time.perf_counter() - t0
+    return result_of(spec, samples, out.x, summ, out.steps, out.result, method, seconds, starts,
+                     out.costs if len(out.costs) > 1 else (), outcome=out)
+
+
+def _solve_starts(spec: Spec, method: str, x_starts: np.ndarray, d: dict, max_steps: int) -> Outcome:
+    if method in METHODS:
+        sol = solve_fn(spec, method, max_steps)(jnp.asarray(x_starts), d)
+        best, costs = _best(sol)
+        x, steps, result = np.asarray(sol.x)[best], int(np.asarray(sol.steps).sum()), int(np.asarray(sol.result)[best])
+    else:
+        sols = [backends.run(method, spec, xs, d, max_steps) for xs in x_starts]
+        best, costs = _best(Solution(None, np.array([s.cost for s in sols]), None, None))
+        x, steps, result = sols[best].x, sum(s.steps for s in sols), sols[best].result
+    found = int(np.sum(costs <= costs[best] * (1 + 1e-6)))
+    return Outcome(np.asarray(x), float(costs[best]), steps, result, tuple(costs), found, False)
+
+
+def compare(samples: SampleSet, models: Sequence[str], **kw) -> list[FitResult]:
+    """Fit several models; sorted by BIC (best first)."""
+    return sorted((fit(samples, m, **kw) for m in models), key=lambda r: r.bic)
+
+
+def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", max_steps: int = 200,
+              chunk: int = 64, progress: bool = True, shard: bool = True, starts: int = 1, seed: int = 0,
+              loss_scale: float | None = None, use_weights: bool = True) -> list[FitResult]:
+    """Fit many sample sets with one compiled, vmapped solve; the same fit as :func:`fit`, set by set.
+
+    All sets must have the same channel count.  Sets are padded to a common
+    size, processed ``chunk`` at a time (each chunk the same shape: one
+    compile), and, with several devices, sharded along the batch axis with
+    ``jax.sharding`` (XLA partitions the vmapped solve; no scheduler of ours).
+    """
+    model = get_model(model)
+    if not sets:
+        return []
+    _check_options("auto", loss, starts, max_steps)
+    whole("chunk", chunk)
+    cs = {s.n_channels for s in sets}
+    if len(cs) != 1:
+        raise BrdfError(f"batch fit: all sample sets need the same number of channels (found {sorted(cs)})")
+    for s in sets:
+        check_enough_samples(s, model)
+    spec = Spec(model, cs.pop(), loss)
+    method = method_for(spec, "auto")
+    n_pad = bucket(max(s.n for s in sets))
+    devices = jax.devices()
+    n_dev = len(devices) if shard else 1
+    chunk = max(n_dev, (min(chunk, len(sets)) + n_dev - 1) // n_dev * n_dev)
+    solve = solve_fn(spec, method, max_steps, batched=True)
+    summarize = jax.jit(jax.vmap(summary_fn(spec).fn, in_axes=(0, 0, 0)))
+    sharding = None
+    if n_dev > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    from tqdm.auto import tqdm
+
+    results = []
+    bar = tqdm(total=len(sets), desc=f"fitting {model.name}", unit="set", disable=not progress)
+    for begin in range(0, len(sets), chunk):
+        t0 = time.perf_counter()
+        group = list(sets[begin:begin + chunk])
+        real = len(group)
+        group += [group[0]] * (chunk - real)
+        datas = [prepare_data(s, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale) for s in group]
+        stacked = {k: np.stack([dd[k] for dd in datas]) for k in datas[0]}
+        x0 = np.stack([space_filling_starts(spec, _start(spec, s, dd, None, seed), starts, seed)
+                       for s, dd in zip(group, datas)])
+        args = [jnp.asarray(x0), {k: jnp.asarray(v) for k, v in stacked.items()}]
+        if sharding is not None:
+            args = jax.device_put(args, sharding)
+        sol = solve(*args)
+        costs = np.where(np.isfinite(np.asarray(sol.cost)), np.asarray(sol.cost), np.inf)
+        best = np.argmin(costs, axis=1)
+        pick = np.arange(chunk)
+        xs = np.asarray(sol.x)[pick, best]
+        summ = summarize(jnp.asarray(xs), args[1], jnp.asarray([s.sigma is not None for s in group]))
+        summ = {k: np.asarray(v) for k, v in summ.items()}
+        per = (time.perf_counter() - t0) / real
+        for j in range(real):
+            results.append(result_of(spec, group[j], xs[j], {k: v[j] for k, v in summ.items()},
+                                     int(np.asarray(sol.steps)[j, best[j]]), int(np.asarray(sol.result)[j, best[j]]),
+                                     method, per, starts, costs[j] if starts > 1 else (), batch=True))
+        bar.update(real)
+    bar.close()
+    return results

@@ -1,0 +1,124 @@
+"""A box-constrained Levenberg-Marquardt solver, written to be jitted and vmapped whole.
+
+Why our own: a warm optimistix Levenberg-Marquardt fit of cook_torrance to
+10,000 samples x 3 channels measured 45-57 ms here, far above the ~1 ms of
+arithmetic it needs; the gap is per-step overhead.  This solver is one
+``lax.while_loop`` over a few dense P x P normal-equation solves, with the
+Jacobian from one batched forward-mode pass (``jax.jacfwd``), so a fit is a
+single dispatch.  optimistix stays available as a backend (:mod:`.backends`).
+
+Bounds are handled by projection (Kanzow, Yamashita, Fukushima 2004,
+"Levenberg-Marquardt methods with strong local convergence properties for
+solving nonlinear equations with convex constraints"): the trial point is
+clipped into the box, and variables held at a bound by a gradient pointing
+outward are frozen for that step, so an optimum on a bound is reached in a
+few steps with no transform.  Damping follows Nielsen 1999 (gain ratio).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .solution import RESULTS, Solution
+
+#: damping beyond which no step can lower the cost at this precision
+LAMBDA_MAX = 1e16
+#: at a stall, the residual this close to orthogonal to every free Jacobian column (the cosine of MINPACK's
+#: gtol test, scale-free and blind to directions the data do not determine) means "stationary"
+STATIONARY = 1e-5
+
+
+class LMState(NamedTuple):
+    """The solver's state between steps."""
+
+    x: jnp.ndarray  #: current parameters (P,)
+    r: jnp.ndarray  #: residuals at x (M,)
+    jac: jnp.ndarray  #: Jacobian at x (M, P)
+    lam: jnp.ndarray  #: damping, relative to diag(J'J) (Marquardt 1963)
+    nu: jnp.ndarray  #: growth factor of the damping after a rejected step
+    result: jnp.ndarray  #: a RESULTS code; RUNNING until a test ends the loop
+    step: jnp.ndarray  #: steps taken
+
+
+def _residual_and_jacobian(fun, x, args):
+    jac, r = jax.jacfwd(lambda z: (fun(z, *args),) * 2, has_aux=True)(x)
+    return r, jac
+
+
+def _free_system(s: LMState, lower, upper):
+    """Gradient, normal matrix and the mask of variables not held at a bound by the gradient."""
+    g = s.jac.T @ s.r
+    a = s.jac.T @ s.jac
+    frozen = ((s.x <= lower) & (g > 0)) | ((s.x >= upper) & (g < 0))
+    return g, a, ~frozen
+
+
+def _solve(a, g, free, lam):
+    p = a.shape[0]
+    both = free[:, None] & free[None, :]
+    diag = jnp.maximum(jnp.diagonal(a), 1e-30)
+    m = jnp.where(both, a + lam * jnp.diag(diag), jnp.eye(p, dtype=a.dtype))
+    step = jnp.linalg.solve(m, jnp.where(free, -g, 0.0))
+    return jnp.where(jnp.isfinite(step), step, 0.0)
+
+
+def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int = 100,
+                        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-12) -> Solution:
+    """Minimise 0.5 ||fun(x, *args)||^2 subject to lower <= x <= upper.
+
+    ``fun`` maps a (P,) vector to an (M,) residual vector.  Everything is
+    traceable: call it inside ``jax.jit`` and ``jax.vmap``.  Returns a
+    :class:`~.solution.Solution` whose ``result`` is a :class:`RESULTS` code:
+    FTOL, XTOL or GTOL when a test passed; PRECISION when no step lowers the
+    cost any more and the residual is orthogonal to every free Jacobian column
+    within 1e-5 (a stationary point at machine precision); STALLED when no step
+    lowers the cost although it is not; MAX_STEPS; NONFINITE when the start's
+    cost is not finite.
+    """
+    x0 = jnp.clip(x0, lower, upper)
+    r0, j0 = _residual_and_jacobian(fun, x0, args)
+    finite0 = jnp.isfinite(r0 @ r0) & jnp.all(jnp.isfinite(j0))
+
+    def body(s: LMState) -> LMState:
+        cost = 0.5 * s.r @ s.r
+        g, a, free = _free_system(s, lower, upper)
+        step = _solve(a, g, free, s.lam)
+        x_new = jnp.clip(s.x + step, lower, upper)
+        step = x_new - s.x
+        r_new, jac_new = _residual_and_jacobian(fun, x_new, args)
+        cost_new = 0.5 * r_new @ r_new
+        cost_new = jnp.where(jnp.isfinite(cost_new), cost_new, jnp.inf)
+        predicted = -(g @ step) - 0.5 * step @ (a @ step)
+        rho = (cost - cost_new) / jnp.maximum(predicted, 1e-300)
+        accept = cost_new < cost
+        # Nielsen's damping update
+        lam = jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
+        nu = jnp.where(accept, 2.0, s.nu * 2.0)
+        x = jnp.where(accept, x_new, s.x)
+        r = jnp.where(accept, r_new, s.r)
+        jac = jnp.where(accept, jac_new, s.jac)
+        g_free = jnp.where(free, jnp.abs(jac.T @ r), 0.0)
+        small_f = accept & (cost - cost_new <= ftol * cost)
+        small_x = accept & (jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol))
+        small_g = jnp.max(g_free, initial=0.0) <= gtol * jnp.maximum(1.0, 0.5 * r @ r)
+        stalled = lam > LAMBDA_MAX
+        # a stall at a stationary point is convergence: the residual is orthogonal to the free columns
+        # (columns the data hardly depend on are left out: their cosine is rounding noise)
+        col = jnp.sqrt(jnp.sum(jac * jac, axis=0))
+        informative = col > 1e-8 * jnp.max(col, initial=0.0)
+        cosine = jnp.where(informative, g_free / jnp.maximum(col * jnp.sqrt(r @ r), 1e-300), 0.0)
+        stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
+        n = s.step + 1
+        result = jnp.select(
+            [small_g, small_f, small_x, stalled & stationary, stalled, n >= max_steps],
+            [RESULTS.GTOL, RESULTS.FTOL, RESULTS.XTOL, RESULTS.PRECISION, RESULTS.STALLED, RESULTS.MAX_STEPS],
+            RESULTS.RUNNING)
+        return LMState(x, r, jac, lam, nu, result, n)
+
+    init = LMState(x0, r0, j0, jnp.asarray(1e-3, x0.dtype), jnp.asarray(2.0, x0.dtype),
+                   jnp.where(finite0, RESULTS.RUNNING, RESULTS.NONFINITE), jnp.asarray(0))
+    end = jax.lax.while_loop(lambda s: s.result == RESULTS.RUNNING, body, init)
+    return Solution(end.x, 0.5 * end.r @ end.r, end.step, end.result)

@@ -1,0 +1,177 @@
+"""The least-squares problem: padded struct-of-arrays data, the losses, residuals, and what a fit needs.
+
+A fit minimises ``1/2 sum r^2`` over the flat parameter vector of a
+:class:`~brdffit.params.Layout`, where ``r`` is the loss's residual of every
+(sample, channel).  Everything the compiled functions are specialised on is in
+:class:`Spec`; the data are a dict of arrays, padded with zero-weight rows to
+one of a few sizes (:func:`bucket`) so that a new file rarely recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import BrdfError, OptionError
+from ..models import Model
+from ..params import Layout
+from ..samples import SampleSet
+
+LOSSES = {
+    "wls": "weighted least squares, (f - y) / sigma (unweighted when the data have no sigma)",
+    "cosine": "cosine-weighted error (f - y) cos(theta_i) / sigma (Ngan et al. 2005)",
+    "log": "log error log(1 + f cos theta_i) - log(1 + y cos theta_i) (Low et al. 2012)",
+    "cbrt": "cube-root error (f cos theta_i + 1e-3)^(1/3) - (y cos theta_i + 1e-3)^(1/3)",
+    "huber": "Huber loss of the weighted residual (robust to outliers)",
+    "cauchy": "Cauchy (Lorentzian) loss of the weighted residual (robust to gross outliers)",
+}
+#: losses whose residual is affine in the model's value (variable projection keeps them exact)
+LINEAR_LOSSES = ("wls", "cosine")
+#: Huber's constant: 95% efficiency at Gaussian noise (Huber 1981)
+HUBER_K = 1.345
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """Everything static about a fit: what jitted functions are specialised on.
+
+    The robust losses' scale is data (``d["scale"]``), not part of the spec: one
+    compiled solver serves every file, whatever its scale.
+    """
+
+    model: Model
+    n_channels: int
+    loss: str = "wls"
+
+    @property
+    def layout(self) -> Layout:
+        return Layout(self.model, self.n_channels)
+
+    @property
+    def key(self) -> str:
+        """A stable name for caches: model, channels and loss."""
+        return f"{self.model.name}/{self.n_channels}/{self.loss}"
+
+
+def check_loss(loss: str) -> str:
+    if loss not in LOSSES:
+        raise OptionError("loss", f"unknown loss '{loss}' (known: {', '.join(LOSSES)})")
+    return loss
+
+
+def default_loss_scale(samples: SampleSet) -> float:
+    """The scale of the robust losses, one rule for single and batch fits.
+
+    With sigmas the residuals are in units of sigma, and Huber's 1.345 is the
+    classical choice; without, 1.345 times a robust spread of the values (5% of
+    their MAD about the median, the scale of a relative error of a few per cent).
+    """
+    if samples.sigma is not None:
+        return HUBER_K
+    v = samples.values[samples.mask]
+    mad = np.median(np.abs(v - np.median(v))) * 1.4826 if v.size else 0.0
+    return float(HUBER_K * max(mad * 0.05, 1e-6))
+
+
+def check_enough_samples(samples: SampleSet, model: Model, n_params: int | None = None) -> int:
+    """Raise unless the fitted (unmasked) values outnumber the parameters; return their count.
+
+    One value more than the parameters is the least that leaves a residual
+    degree of freedom for an uncertainty estimate.
+    """
+    n_params = Layout(model, samples.n_channels).size if n_params is None else n_params
+    n_obs = int(np.count_nonzero(samples.mask))
+    if n_obs <= n_params:
+        src = samples.provenance.get("file", "samples")
+        masked = samples.mask.size - n_obs
+        detail = f"{samples.n} samples x {samples.n_channels} channels" + (f", {masked} masked" if masked else "")
+        raise BrdfError(f"{src}: {n_obs} values ({detail}) are too few for the {n_params} parameters of "
+                        f"'{model.name}' (need at least {n_params + 1})")
+    return n_obs
+
+
+def bucket(n: int) -> int:
+    """Pad sizes to a few shapes so that repeated fits reuse compiled code: 256 and 1,024 rows for small
+    sets (the compiled code costs more than their padding), then at most 25% waste."""
+    if n <= 256:
+        return 256
+    if n <= 1024:
+        return 1024
+    p = 2 ** math.floor(math.log2(n))
+    for f in (1.0, 1.25, 1.5, 1.75, 2.0):
+        if n <= f * p:
+            return int(f * p)
+    return 2 * p  # pragma: no cover - the loop ends at 2 p
+
+
+def prepare_data(samples: SampleSet, loss: str, n_pad: int | None = None, use_weights: bool = True,
+                 loss_scale: float | None = None) -> dict:
+    """Struct-of-arrays data for the residual, padded to ``n_pad`` rows with zero weight.
+
+    Keys: the six direction components ``ix .. oz`` (N,), the values ``y``, the
+    residual weights ``w`` and the mask ``m`` (1 where a value is fitted) (N, C),
+    ``cos_i`` (N,) for the cosine-weighted losses, and ``scale`` (a 0-d array),
+    the robust losses' scale (:func:`default_loss_scale` unless given).
+    """
+    n = samples.n
+    n_pad = n_pad or bucket(n)
+    w = samples.mask.astype(float)
+    if samples.sigma is not None:
+        w = w / np.where(samples.sigma > 0, samples.sigma, np.inf)
+    if use_weights and samples.weights is not None:
+        w = w * np.sqrt(samples.weights)[:, None]
+    y = np.where(samples.mask, samples.values, 0.0)
+    cos_i = np.clip(samples.wi[:, 2], 0.0, 1.0)
+    if loss == "cosine":
+        w = w * cos_i[:, None]
+
+    def pad(a, value=0.0):
+        out = np.full((n_pad,) + a.shape[1:], value, float)
+        out[:n] = a
+        return out
+
+    return {
+        "ix": pad(samples.wi[:, 0]), "iy": pad(samples.wi[:, 1]), "iz": pad(samples.wi[:, 2], 1.0),
+        "ox": pad(samples.wo[:, 0]), "oy": pad(samples.wo[:, 1]), "oz": pad(samples.wo[:, 2], 1.0),
+        "y": pad(y), "w": pad(w), "m": pad(samples.mask.astype(float)), "cos_i": pad(cos_i),
+        "scale": np.asarray(default_loss_scale(samples) if loss_scale is None else float(loss_scale)),
+    }
+
+
+def predict(spec: Spec, x, d):
+    """Model values (N, C) at the data's directions for the flat parameter vector x."""
+    p = spec.layout.unflatten(x)
+    f = spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
+    return jnp.broadcast_to(f, d["y"].shape)
+
+
+def _robust(r, loss, scale):
+    """Residual whose square is 2 rho(r): Huber and Cauchy as least-squares residuals."""
+    a = jnp.abs(r) / scale
+    if loss == "huber":
+        big = a > 1.0
+        return jnp.where(big, jnp.sign(r) * scale * jnp.sqrt(jnp.where(big, 2.0 * a - 1.0, 1.0)), r)
+    if loss == "cauchy":
+        small = a < 1e-8
+        return jnp.where(small, r, jnp.sign(r) * scale * jnp.sqrt(jnp.log1p(jnp.where(small, 1.0, a * a))))
+    return r
+
+
+def residuals_from_prediction(spec: Spec, f, d):
+    """The loss's residuals (N, C) from model values f (N, C)."""
+    y, w, c = d["y"], d["w"], d["cos_i"][:, None]
+    if spec.loss == "log":
+        e = jnp.log1p(jnp.maximum(f, 0.0) * c) - jnp.log1p(jnp.maximum(y, -0.99) * c)
+    elif spec.loss == "cbrt":
+        e = jnp.cbrt(jnp.maximum(f, 0.0) * c + 1e-3) - jnp.cbrt(jnp.maximum(y, 0.0) * c + 1e-3)
+    else:
+        e = f - y
+    return _robust(w * e, spec.loss, d["scale"])
+
+
+def residuals(spec: Spec, x, d):
+    """The flat residual vector (N * C) at parameter vector x."""
+    return residuals_from_prediction(spec, predict(spec, x, d), d).ravel()

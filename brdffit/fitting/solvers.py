@@ -1,0 +1,130 @@
+"""The compiled functions of a fit, built once per spec and shape and kept (in process and on disk).
+
+``solve_fn``
+    (starts (S, P), data) -> :class:`~.solution.Solution` with leading axis S:
+    variable projection (``varpro``) or Levenberg-Marquardt over all
+    parameters (``lm``), vmapped over starts; ``batched`` adds a leading axis
+    over data sets.
+``summary_fn``
+    (x, data, has_sigma) -> :func:`~.uncertainty.summary`: covariance, bounds and
+    identifiability in one call, so the (M, P) Jacobian never leaves the compiled code.
+``scan_fn``
+    (candidates (K, P), data) -> costs (K, C) per channel, for the search's candidates.
+
+Built-in models are kept on disk as exported modules (:mod:`brdffit.aot`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..aot import cached
+from ..models import is_builtin
+from . import varpro
+from .lm import levenberg_marquardt
+from .problem import Spec, residuals, residuals_from_prediction
+from .solution import RESULTS, Solution
+from .uncertainty import summary
+
+METHODS = ("varpro", "lm")
+
+
+def _varpro_solve(spec: Spec, max_steps: int):
+    layout = spec.layout
+    sp = varpro.split(spec)
+    idx = np.array(sp.theta_idx, dtype=int)
+    lo, hi = layout.lower[idx], layout.upper[idx]
+
+    def solve(x0, d) -> Solution:
+        if idx.size == 0:  # nothing to iterate on: the linear solve is the whole fit
+            cols, f = varpro.project(spec, jnp.zeros(0), d)
+            r = residuals_from_prediction(spec, f, d).ravel()
+            return Solution(varpro.assemble(spec, jnp.zeros(0), cols), 0.5 * r @ r, jnp.asarray(1),
+                            jnp.asarray(RESULTS.SUCCESSFUL))
+        sol = levenberg_marquardt(lambda t, d: varpro.residuals(spec, t, d), x0[idx], lo, hi, (d,),
+                                  max_steps=max_steps)
+        cols, _ = varpro.project(spec, sol.x, d)
+        return sol._replace(x=varpro.assemble(spec, sol.x, cols))
+
+    return solve
+
+
+def _lm_solve(spec: Spec, max_steps: int, continuation: bool = True):
+    layout = spec.layout
+    lo, hi = layout.lower, layout.upper
+    shape = ~layout.per_channel
+
+    def fun(x, d):
+        return residuals(spec, x, d)
+
+    def solve(x0, d) -> Solution:
+        x0 = jnp.clip(x0, lo, hi)
+        direct = levenberg_marquardt(fun, x0, lo, hi, (d,), max_steps=max_steps)
+        if not continuation or not (shape.any() and not shape.all()):
+            return direct
+        # and a continuation from the same start: first move the lobe with the colours pinned (equal
+        # bounds freeze them), then everything.  Each of the two paths alone was measured to end in a
+        # false minimum on some data (the direct one on a conductor's eta and k, the continuation on
+        # cook_torrance from its defaults); both run, the better is kept.
+        pre = levenberg_marquardt(fun, x0, jnp.where(shape, lo, x0), jnp.where(shape, hi, x0), (d,),
+                                  max_steps=max_steps)
+        alt = levenberg_marquardt(fun, pre.x, lo, hi, (d,), max_steps=max_steps)
+        take = alt.cost < direct.cost
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), alt, direct)
+        return best._replace(steps=direct.steps + pre.steps + alt.steps)
+
+    return solve
+
+
+@functools.lru_cache(maxsize=None)
+def solve_fn(spec: Spec, method: str, max_steps: int, batched: bool = False, continuation: bool = True):
+    """A jitted solve from several starts: (x0 (S, P), data) -> Solution (S, ...); see the module docstring.
+
+    ``lm`` runs a direct and a continuation path from each start and keeps the
+    better, unless ``continuation`` is off (starts from the search are good
+    enough for the direct one alone).
+    """
+    solve = _varpro_solve(spec, max_steps) if method == "varpro" else _lm_solve(spec, max_steps, continuation)
+    fn = jax.vmap(solve, in_axes=(0, None))
+    if batched:
+        fn = jax.vmap(fn, in_axes=(0, 0))
+    # batches may arrive sharded over devices: those are traced as usual, not exported
+    return cached(f"solve/{spec.key}/{method}/{max_steps}/{continuation}", jax.jit(fn),
+                  enabled=is_builtin(spec.model) and not batched)
+
+
+@functools.lru_cache(maxsize=None)
+def summary_fn(spec: Spec):
+    """The uncertainty summary at x (:func:`~.uncertainty.summary`): one compiled call."""
+    return cached(f"summary/{spec.key}", jax.jit(lambda x, d, has_sigma: summary(spec, x, d, has_sigma)),
+                  enabled=is_builtin(spec.model))
+
+
+@functools.lru_cache(maxsize=None)
+def scan_fn(spec: Spec):
+    """Per-channel costs (K, C) of many candidate vectors at once; projected parameters solved exactly."""
+    project = varpro.can_project(spec)
+    sp = varpro.split(spec)
+    idx = np.array(sp.theta_idx, dtype=int)
+
+    def one(x, d):
+        r = varpro.residuals(spec, x[idx], d) if project else residuals(spec, x, d)
+        r = r.reshape(-1, spec.n_channels)
+        return 0.5 * jnp.sum(r * r, axis=0)
+
+    if project and not sp.channel_theta and idx.size:  # the Gram form: several times faster
+        fn = jax.jit(lambda xs, d: varpro.scan_costs(spec, xs[:, idx], d))
+    else:
+        fn = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    return cached(f"scan/{spec.key}/{project}", fn, enabled=is_builtin(spec.model))
+
+
+def clear() -> None:
+    """Forget every compiled function of this module (and JAX's caches): bounds the memory of a long process."""
+    for fn in (solve_fn, summary_fn, scan_fn):
+        fn.cache_clear()
+    jax.clear_caches()

@@ -1,0 +1,121 @@
+"""Where solves start: the unit box, a space-filling design, and the data-driven guess.
+
+Nothing here is compiled: the candidates are made with numpy and scored by
+one compiled call (:func:`brdffit.fitting.solvers.scan_fn`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable
+
+import numpy as np
+
+from ..params import Layout
+from ..samples import SampleSet
+from .problem import Spec
+from .varpro import can_project, split
+
+
+def to_unit(layout: Layout, x):
+    """Map parameters to [0, 1] (log scale for log-scale parameters)."""
+    lo, hi, lg = layout.lower, layout.upper, layout.log_scale
+    llo = np.log(np.maximum(lo, hi * 1e-8))
+    return np.where(lg, (np.log(np.maximum(x, np.exp(llo))) - llo) / (np.log(hi) - llo), (x - lo) / (hi - lo))
+
+
+def from_unit(layout: Layout, u):
+    """The inverse of :func:`to_unit`, clipped into the box."""
+    lo, hi, lg = layout.lower, layout.upper, layout.log_scale
+    llo = np.log(np.maximum(lo, hi * 1e-8))
+    x = np.where(lg, np.exp(llo + u * (np.log(hi) - llo)), lo + u * (hi - lo))
+    return np.clip(x, lo, hi)
+
+
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
+
+
+@functools.lru_cache(maxsize=64)
+def design(n: int, dim: int, seed: int) -> np.ndarray:
+    """n space-filling points in [0, 1)^dim: a Halton sequence with a random shift (Cranley-Patterson).
+
+    Written here rather than taken from scipy.stats.qmc: importing scipy.stats costs more
+    (0.5-2.7 s measured here) than a cold CLI fit has to spend.  Beyond 25 dimensions the
+    remaining coordinates are random.
+    """
+    rng = np.random.default_rng(seed)
+    out = rng.random((n, dim))
+    idx = np.arange(1, n + 1)
+    for j in range(min(dim, len(_PRIMES))):
+        b, f, r, k = _PRIMES[j], 1.0, np.zeros(n), idx.copy()
+        while np.any(k > 0):
+            f /= b
+            r += f * (k % b)
+            k //= b
+        out[:, j] = (r + rng.random()) % 1.0
+    out.setflags(write=False)
+    return out
+
+
+def diffuse_mask(spec: Spec) -> np.ndarray:
+    """Flat entries of the per-channel parameters declared with role ``diffuse``."""
+    return np.concatenate([np.full(n, s.per_channel and s.role == "diffuse")
+                           for s, n in zip(spec.model.params, spec.layout.sizes)])
+
+
+def diffuse_floor(spec: Spec, d: dict, x: np.ndarray) -> np.ndarray:
+    """``x`` with its diffuse parameters at pi times the 10th percentile of each channel of the data ``d``."""
+    layout, x = spec.layout, x.copy()
+    mask = diffuse_mask(spec)
+    if mask.any():
+        floor = np.full(spec.n_channels, 0.5)
+        for c in range(spec.n_channels):
+            v = d["y"][d["m"][:, c] > 0, c]
+            if v.size:
+                floor[c] = math.pi * np.partition(v, int(0.1 * (v.size - 1)))[int(0.1 * (v.size - 1))]
+        x[mask] = np.clip(np.tile(floor, mask.sum() // spec.n_channels), layout.lower[mask], layout.upper[mask])
+    return x
+
+
+def subsample(d: dict, size: int = 1024) -> dict:
+    """An evenly strided subsample of at most ``size`` rows (host arrays: the same shape for every data set)."""
+    n = d["y"].shape[0]
+    if n <= size:
+        return d
+    return {k: (np.asarray(v)[:: n // size][:size] if np.ndim(v) else v) for k, v in d.items()}
+
+
+def initial_guess(spec: Spec, samples: SampleSet, d: dict, scan: Callable, seed: int = 0) -> np.ndarray:
+    """Data-driven start: diffuse level from the darkest samples, the rest from a coarse scan.
+
+    The diffuse parameters start at pi times the 10th percentile of each
+    channel (the floor a diffuse term explains); the iterated parameters are
+    chosen from 32 space-filling candidates by their cost (``scan``: candidates
+    (K, P) and data -> per-channel costs (K, C)), with the projected parameters solved exactly
+    where variable projection applies (else at their defaults).  This finds
+    the lobe width from the peak without model-specific rules.
+    """
+    layout = spec.layout
+    x = diffuse_floor(spec, d, layout.default.copy())
+    sp = split(spec)
+    idx = np.array(sp.theta_idx if can_project(spec) else
+                   [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
+    if idx.size == 0:
+        return x
+    n_cand = 32
+    cands = np.repeat(x[None], n_cand, axis=0)
+    unit = np.tile(to_unit(layout, x), (n_cand - 1, 1))
+    unit[:, idx] = design(n_cand - 1, len(idx), seed)
+    cands[1:, idx] = from_unit(layout, unit)[:, idx]
+    costs = np.asarray(scan(cands, subsample(d))).sum(axis=-1)
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    return cands[int(np.argmin(costs))]
+
+
+def space_filling_starts(spec: Spec, first: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """``k`` starts: ``first`` then a shifted Halton design over the box (log scale where marked)."""
+    if k <= 1:
+        return first[None]
+    u = design(k - 1, spec.layout.size, seed + 1)
+    return np.concatenate([first[None], from_unit(spec.layout, u)])

@@ -1,0 +1,91 @@
+"""Uncertainty at the optimum: Gauss-Newton covariance, bounds, identifiability, in one compiled call.
+
+:func:`summary` is traceable (it runs inside the compiled, vmapped call of a
+batch as well); :func:`identifiability_warnings` only turns its arrays into words.
+
+The covariance is ``s^2 (J'J)^-1`` over the parameters not on a bound, in the
+natural parameters, with ``s^2 = 1`` when the data carry sigmas and the
+reduced chi-square otherwise.  Degeneracy is judged on every parameter, those
+on a bound too: a parameter the data cannot determine often drifts to a
+bound, and must be named all the same.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .problem import Spec, predict, residuals, residuals_from_prediction
+
+#: a normal-matrix eigenvalue this small against the largest marks a combination the data cannot determine
+CONDITION = 1e-8
+#: correlations beyond this are reported
+STRONG_CORRELATION = 0.995
+
+
+def summary(spec: Spec, x, d, has_sigma):
+    """Everything the result needs at x, as arrays (traceable, vmappable).
+
+    Keys: ``rss`` (r.r), ``n_used``, ``rmse`` (of f - y over the fitted values),
+    ``cov`` (P, P; NaN on rows of parameters at a bound), ``at_bound``, ``col_ok``
+    (the data depend on the parameter), ``eigval``/``eigvec`` of the
+    scale-normalised normal matrix.
+    """
+    layout = spec.layout
+    lo, hi = jnp.asarray(layout.lower), jnp.asarray(layout.upper)
+    f = predict(spec, x, d)
+    r = residuals_from_prediction(spec, f, d).ravel()
+    jac = jax.jacfwd(lambda z: residuals(spec, z, d))(x)
+    jtj = jac.T @ jac
+    rss = r @ r
+    m = d["m"]
+    n_used = jnp.sum(m)
+    span = hi - lo
+    at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
+    free = ~at_bound
+    both = free[:, None] & free[None, :]
+    dof = jnp.maximum(n_used - jnp.sum(free), 1.0)
+    s2 = jnp.where(has_sigma, 1.0, rss / dof)
+    scale = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 1e-300))
+    a = jnp.where(both, jtj / jnp.outer(scale, scale), jnp.eye(len(x), dtype=x.dtype))
+    inv = jnp.linalg.pinv(a, rtol=1e-14, hermitian=True) / jnp.outer(scale, scale)
+    cov = jnp.where(both, s2 * inv, jnp.nan)
+    eigval, eigvec = jnp.linalg.eigh(jtj / jnp.outer(scale, scale))
+    col = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 0.0))
+    col_ok = col > 1e-9 * jnp.maximum(jnp.max(col), 1e-300)
+    err = jnp.where(m > 0, f - d["y"], 0.0)
+    rmse = jnp.sqrt(jnp.sum(err * err) / jnp.maximum(n_used, 1.0))
+    return {"rss": rss, "n_used": n_used, "rmse": rmse, "cov": cov, "at_bound": at_bound, "col_ok": col_ok,
+            "eigval": eigval, "eigvec": eigvec}
+
+
+def stderr_and_corr(s: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Standard errors (NaN on a bound, inf where the data do not depend on a parameter) and correlations."""
+    cov = np.asarray(s["cov"])
+    sd = np.sqrt(np.abs(np.diagonal(cov)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(sd, sd)
+    sd = np.where(np.asarray(s["col_ok"]), sd, np.inf)
+    sd[np.asarray(s["at_bound"])] = np.nan
+    return sd, corr
+
+
+def identifiability_warnings(labels, s: dict, corr: np.ndarray) -> list[str]:
+    """Words for the parameters the data cannot determine, and for strong correlations."""
+    out = []
+    col_ok = np.asarray(s["col_ok"])
+    bad = [lab for lab, ok in zip(labels, col_ok) if not ok]
+    if bad:
+        out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
+    ev, vec = np.asarray(s["eigval"]), np.asarray(s["eigvec"])
+    for k in np.flatnonzero(ev < CONDITION * max(ev.max(initial=0.0), 1e-300)):
+        names = [lab for lab, v in zip(labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
+        if len(names) > 1:
+            out.append(f"not identifiable from these samples: only a combination of {', '.join(names)} is "
+                       f"determined (normal matrix condition > {1 / CONDITION:.0e})")
+    for i, j in zip(*np.triu_indices(len(labels), 1)):
+        if (np.isfinite(corr[i, j]) and abs(corr[i, j]) > STRONG_CORRELATION and labels[i] not in bad
+                and labels[j] not in bad):
+            out.append(f"{labels[i]} and {labels[j]} are strongly correlated (r = {corr[i, j]:+.4f})")
+    return out

@@ -1,0 +1,226 @@
+"""Variable projection: the colour parameters solved exactly for every trial of the others.
+
+Golub and Pereyra 1973, "The differentiation of pseudo-inverses and nonlinear
+least squares problems whose variables separate".  Where a model is affine in
+some per-channel parameters (declared ``affine`` on the parameter: kd, f0,
+ks, albedo...) and the loss keeps that (``wls``, ``cosine``), the model is
+``f = B0(theta) + B(theta) c`` in each channel, with ``theta`` the remaining
+parameters (roughness, anisotropy, exponents, and per-channel ones that are
+not affine, such as a conductor's eta and k).  For each ``theta`` the optimal
+``c`` of every channel is a tiny box-constrained linear least-squares problem,
+solved exactly by enumerating its active sets, and Levenberg-Marquardt runs
+over ``theta`` alone: 1-3 parameters instead of 7-10 for the usual models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .problem import LINEAR_LOSSES, Spec
+
+#: 3^6: the bound patterns of at most six projected parameters are enumerated
+MAX_PATTERNS = 729
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """Where the projected (affine, per-channel) and the iterated parameters live in the flat vector."""
+
+    affine: tuple[str, ...]  #: names of the projected parameters
+    affine_idx: tuple[tuple[int, ...], ...]  #: [k][channel] -> flat index
+    theta_idx: tuple[int, ...]  #: flat indices of everything else, in order
+    channel_theta: bool  #: some iterated parameter is per channel (the basis differs between channels)
+
+
+@functools.lru_cache(maxsize=None)
+def split(spec: Spec) -> Split:
+    layout = spec.layout
+    affine, affine_idx, theta_idx, channel_theta, i = [], [], [], False, 0
+    for s, n in zip(spec.model.params, layout.sizes):
+        if s.per_channel and s.affine:
+            affine.append(s.name)
+            affine_idx.append(tuple(range(i, i + n)))
+        else:
+            theta_idx.extend(range(i, i + n))
+            channel_theta = channel_theta or (s.per_channel and spec.n_channels > 1)
+        i += n
+    return Split(tuple(affine), tuple(affine_idx), tuple(theta_idx), channel_theta)
+
+
+def can_project(spec: Spec) -> bool:
+    k = len(split(spec).affine)
+    return spec.loss in LINEAR_LOSSES and 0 < k and 3**k <= MAX_PATTERNS
+
+
+def colour_bounds(spec: Spec) -> tuple[np.ndarray, np.ndarray]:
+    names = split(spec).affine
+    return (np.array([spec.model.spec(n).lower for n in names]), np.array([spec.model.spec(n).upper for n in names]))
+
+
+def _basis(spec: Spec, theta, d):
+    """B0 and B with f = B0 + B c: shapes (N,), (N, K) when the basis is shared by all channels,
+    else (N, C), (N, C, K)."""
+    vals = _unit_values(spec, theta, d)  # (K+1, N) or (K+1, N, C)
+    return vals[0], jnp.moveaxis(vals[1:] - vals[0], 0, -1)
+
+
+def _unit_values(spec: Spec, theta, d):
+    """The model at theta with the projected parameters at 0 and at each unit vector: (K+1, N[, C])."""
+    sp = split(spec)
+    layout, c = spec.layout, spec.n_channels
+    k = len(sp.affine)
+    x = jnp.zeros(layout.size, theta.dtype)
+    if sp.theta_idx:
+        x = x.at[np.array(sp.theta_idx)].set(theta)
+    base = layout.unflatten(x)
+    units = jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k)])  # (K+1, K)
+
+    def one(cvec):
+        p = dict(base)
+        for j, name in enumerate(sp.affine):
+            p[name] = jnp.broadcast_to(cvec[j], (c,)) if sp.channel_theta else cvec[j]
+        return spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
+
+    return jax.vmap(one)(units)
+
+
+def patterns(k: int) -> np.ndarray:
+    """All assignments of each projected parameter to free (0), lower (1) or upper (2)."""
+    return np.array(list(itertools.product((0, 1, 2), repeat=k)), dtype=np.int32)
+
+
+def spd_solve(a, b):
+    """Solve a x = b for a small symmetric positive definite a by an unrolled Cholesky.
+
+    K is static and at most 6 here; unrolled elementwise arithmetic fuses with the rest of the
+    step, where a batched LAPACK call per pattern and channel measured slower on the CPU.
+    """
+    k = a.shape[-1]
+    chol = [[None] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            v = a[i, j] - sum(chol[i][m] * chol[j][m] for m in range(j))
+            chol[i][j] = jnp.sqrt(jnp.maximum(v, 1e-300)) if i == j else v / chol[j][j]
+    y = []
+    for i in range(k):
+        y.append((b[i] - sum(chol[i][m] * y[m] for m in range(i))) / chol[i][i])
+    x = [None] * k
+    for i in reversed(range(k)):
+        x[i] = (y[i] - sum(chol[m][i] * x[m] for m in range(i + 1, k))) / chol[i][i]
+    return jnp.stack(x)
+
+
+def box_lstsq(gram, rhs, const, lo, hi, pats):
+    """min_c c'Gc - 2 b'c + const over lo <= c <= hi, exactly, by enumerating active sets (small K).
+
+    Every pattern fixes some parameters at a bound and solves for the rest; the
+    feasible solution of least cost is the optimum, since the problem is convex
+    and its optimum has some active set.
+    """
+    scale = jnp.sqrt(jnp.maximum(jnp.diagonal(gram), 1e-300))
+
+    def solve(pat):
+        free = pat == 0
+        fixed = jnp.where(pat == 1, lo, hi)
+        both = free[:, None] & free[None, :]
+        g = jnp.where(both, gram, 0.0) / (scale[:, None] * scale[None, :])
+        g = g + jnp.diag(jnp.where(free, 1e-12, 1.0))
+        b = jnp.where(free, rhs - gram @ jnp.where(free, 0.0, fixed), 0.0) / scale
+        c = jnp.where(free, spd_solve(g, b) / scale, fixed)
+        feasible = jnp.all(jnp.where(free, (c >= lo - 1e-12) & (c <= hi + 1e-12), True))
+        cost = c @ gram @ c - 2.0 * rhs @ c + const
+        return jnp.clip(c, lo, hi), jnp.where(feasible, cost, jnp.inf)
+
+    cs, costs = jax.vmap(solve)(pats)
+    return cs[jnp.argmin(costs)]
+
+
+def _gram(bt, b0, d):
+    """Normal equations of the shared-basis projection: G (C, K, K), rhs (C, K), const (C,).
+
+    ``bt`` (K, N) are the basis rows, ``b0`` (N,) the offset; every sum over
+    samples is a matrix product (rows, N) @ (N, C), which XLA runs as one GEMM
+    (also under vmap and jacfwd), where forming (N, K, K) first measured 3x slower.
+    """
+    k = bt.shape[0]
+    w2, y = d["w"] ** 2, d["y"]
+    wy = w2 * y
+    pairs = [(a, b) for a in range(k) for b in range(a, k)]
+    gq = jnp.stack([bt[a] * bt[b] for a, b in pairs]) @ w2  # (pairs, C)
+    gram = jnp.stack([jnp.stack([gq[pairs.index((min(a, b), max(a, b)))] for b in range(k)], 0)
+                      for a in range(k)], 0)  # (K, K, C)
+    rhs = bt @ wy - (bt * b0) @ w2  # (K, C)
+    const = jnp.sum(wy * y, axis=0) - 2.0 * (b0 @ wy) + (b0 * b0) @ w2  # (C,)
+    return jnp.moveaxis(gram, -1, 0), rhs.T, const
+
+
+def project(spec: Spec, theta, d):
+    """Optimal projected parameters (K, C) at theta, and the prediction f (N, C) they give."""
+    lo, hi = (jnp.asarray(a) for a in colour_bounds(spec))
+    vals = _unit_values(spec, theta, d)
+    k = vals.shape[0] - 1
+    pats = jnp.asarray(patterns(k))
+    if vals.ndim == 2:  # one basis for every channel
+        b0, bt = vals[0], vals[1:] - vals[0]
+        gram, rhs, const = _gram(bt, b0, d)
+        cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
+        return cols.T, b0[:, None] + bt.T @ cols.T
+    b0, b = vals[0], jnp.moveaxis(vals[1:] - vals[0], 0, -1)  # (N, C), (N, C, K)
+    w2 = d["w"] ** 2
+    t = d["y"] - b0
+    gram = jnp.einsum("nck,ncl->ckl", b * w2[..., None], b)
+    rhs = jnp.einsum("nck,nc->ck", b, w2 * t)
+    const = jnp.sum(w2 * t * t, axis=0)
+    cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
+    return cols.T, b0 + jnp.einsum("nck,ck->nc", b, cols)
+
+
+def scan_costs(spec: Spec, thetas, d, chunk: int = 64):
+    """Costs 1/2 r.r per channel (B, C) at many thetas (B, P_theta), projected parameters at their optimum.
+
+    The same numbers as :func:`residuals` at each theta, computed in the Gram form
+    c'Gc - 2 b'c + const, with every sum over samples a matrix product
+    (candidates x unit values, N) @ (N, C), in chunks of ``chunk`` candidates that
+    stay in cache: measured 6x faster than the residuals of each candidate on
+    400 candidates x 1,024 rows.  For a basis shared by all channels (no
+    per-channel theta); :func:`residuals` serves the others.
+    """
+    lo, hi = (jnp.asarray(a) for a in colour_bounds(spec))
+    pats = jnp.asarray(patterns(len(split(spec).affine)))
+
+    def one(t):
+        vals = _unit_values(spec, t, d)
+        gram, rhs, const = _gram(vals[1:] - vals[0], vals[0], d)
+        cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
+        cost = jnp.einsum("ck,ckl,cl->c", cols, gram, cols) - 2.0 * jnp.sum(rhs * cols, -1) + const
+        return 0.5 * jnp.maximum(cost, 0.0)
+
+    block = jax.vmap(one)
+    n_cand = thetas.shape[0]
+    n_blocks = -(-n_cand // chunk)
+    padded = jnp.concatenate([thetas, jnp.repeat(thetas[-1:], n_blocks * chunk - n_cand, axis=0)])
+    out = jax.lax.map(block, padded.reshape(n_blocks, chunk, -1))
+    return out.reshape(n_blocks * chunk, -1)[:n_cand]
+
+
+def assemble(spec: Spec, theta, cols):
+    """The flat parameter vector from theta and the projected parameters (K, C)."""
+    sp = split(spec)
+    x = jnp.zeros(spec.layout.size, cols.dtype)
+    if sp.theta_idx:
+        x = x.at[np.array(sp.theta_idx)].set(theta)
+    for k, idx in enumerate(sp.affine_idx):
+        x = x.at[np.array(idx)].set(cols[k])
+    return x
+
+
+def residuals(spec: Spec, theta, d):
+    """The weighted residuals (flat, N * C) at theta with the projected parameters at their optimum."""
+    _, f = project(spec, theta, d)
+    return (d["w"] * (f - d["y"])).ravel()

@@ -1,0 +1,152 @@
+"""The fitting package's parts on problems with known answers: the box least squares, the LM, the status codes."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from brdffit import fitting, synth
+from brdffit.fitting import varpro
+from brdffit.fitting.lm import levenberg_marquardt
+from brdffit.fitting.solution import RESULTS
+
+
+def _box(k, rng):
+    a = rng.normal(size=(3 * k, k))
+    y = rng.normal(size=3 * k) * 2.0
+    lo = rng.uniform(-1.0, 0.0, k)
+    hi = lo + rng.uniform(0.2, 1.5, k)
+    return a, y, lo, hi
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 6])
+def test_box_lstsq_matches_an_independent_solver(k):
+    """Active-set enumeration = scipy's bounded least squares (BVLS), on random problems, many on a bound."""
+    rng = np.random.default_rng(k)
+    solve = jax.jit(lambda g, r, c, lo, hi: varpro.box_lstsq(g, r, c, lo, hi, jnp.asarray(varpro.patterns(k))))
+    on_bound = 0
+    for _ in range(20):
+        a, y, lo, hi = _box(k, rng)
+        c = np.asarray(solve(a.T @ a, a.T @ y, y @ y, lo, hi))
+        ref = lsq_linear(a, y, bounds=(lo, hi), method="bvls", tol=1e-14).x
+        np.testing.assert_allclose(c, ref, atol=1e-9)
+        on_bound += int(np.any(np.isclose(c, lo) | np.isclose(c, hi)))
+    assert on_bound >= 5  # the constrained cases are exercised, not just the free optimum
+
+
+def test_box_lstsq_beats_every_point_of_a_dense_grid():
+    """Brute force: no point of a 201 x 201 grid of the box has a lower cost than the solution."""
+    rng = np.random.default_rng(7)
+    pats = jnp.asarray(varpro.patterns(2))
+    for _ in range(5):
+        a, y, lo, hi = _box(2, rng)
+        c = np.asarray(varpro.box_lstsq(a.T @ a, a.T @ y, y @ y, lo, hi, pats))
+        g0, g1 = np.meshgrid(np.linspace(lo[0], hi[0], 201), np.linspace(lo[1], hi[1], 201))
+        pts = np.stack([g0.ravel(), g1.ravel()], 1)
+        grid_cost = np.sum((pts @ a.T - y) ** 2, axis=1)
+        assert np.sum((a @ c - y) ** 2) <= grid_cost.min() + 1e-12
+        assert np.all((c >= lo - 1e-12) & (c <= hi + 1e-12))
+
+
+def _rosenbrock(x):
+    return jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+
+def test_lm_solves_rosenbrock_from_the_textbook_start():
+    """More, Garbow, Hillstrom 1981, problem 1: from (-1.2, 1) to (1, 1), cost 0."""
+    sol = jax.jit(lambda x0: levenberg_marquardt(lambda x: _rosenbrock(x), x0, -jnp.full(2, 10.0),
+                                                 jnp.full(2, 10.0), max_steps=200))(jnp.array([-1.2, 1.0]))
+    np.testing.assert_allclose(np.asarray(sol.x), [1.0, 1.0], atol=1e-8)
+    assert float(sol.cost) < 1e-20 and RESULTS(int(sol.result)).converged
+
+
+def test_lm_stops_on_a_bound_and_reports_why():
+    """min (x - 3)^2 + (y + 1)^2 over x <= 2, y >= 0: the optimum is the corner (2, 0), reached exactly."""
+    fun = lambda x: jnp.stack([x[0] - 3.0, x[1] + 1.0])  # noqa: E731
+    sol = levenberg_marquardt(fun, jnp.array([0.5, 1.0]), jnp.array([-5.0, 0.0]), jnp.array([2.0, 5.0]))
+    np.testing.assert_allclose(np.asarray(sol.x), [2.0, 0.0], atol=1e-12)
+    assert int(sol.steps) <= 10 and RESULTS(int(sol.result)).converged
+
+
+def test_lm_status_codes():
+    lo, hi = -jnp.full(2, 10.0), jnp.full(2, 10.0)
+    one = levenberg_marquardt(_rosenbrock, jnp.array([-1.2, 1.0]), lo, hi, max_steps=1)
+    assert RESULTS(int(one.result)) is RESULTS.MAX_STEPS and not RESULTS.MAX_STEPS.converged
+    bad = levenberg_marquardt(lambda x: x * jnp.nan, jnp.array([1.0, 1.0]), lo, hi)
+    assert RESULTS(int(bad.result)) is RESULTS.NONFINITE and int(bad.steps) == 0
+
+
+def test_every_result_has_a_message_and_exactly_the_successes_converge():
+    for r in RESULTS:
+        assert r.message and isinstance(r.message, str)
+    assert {r for r in RESULTS if r.converged} == {RESULTS.FTOL, RESULTS.XTOL, RESULTS.GTOL, RESULTS.PRECISION,
+                                                   RESULTS.SUCCESSFUL}
+    assert not RESULTS.STALLED.converged  # a stall with a gradient that is not small is no optimum
+
+
+def test_fit_result_maps_the_solver_status_for_every_backend():
+    """A step limit of 1 is never an optimum: every backend's own status must say so, through RESULTS."""
+    s, _ = synth.generate("cook_torrance", {"kd": 0.3, "f0": 0.05, "roughness": 0.4}, "hemisphere", seed=0,
+                          noise=synth.Instrument(gain=0.01, floor=1e-3), n=300)
+    for optimizer in ("lm", "optimistix-lm", "scipy-trf"):
+        r = fitting.fit(s, "cook_torrance", optimizer=optimizer, max_steps=1, x0={"roughness": 0.9})
+        assert not r.converged and r.result in ("MAX_STEPS", "FAILED"), (optimizer, r.result)
+        done = fitting.fit(s, "cook_torrance", optimizer=optimizer)
+        assert done.converged and RESULTS[done.result].converged, (optimizer, done.result)
+
+
+def test_solver_state_is_named():
+    from brdffit.fitting.lm import LMState
+
+    assert LMState._fields == ("x", "r", "jac", "lam", "nu", "result", "step")
+
+
+def _import_graph():
+    """brdffit's modules and the brdffit modules each imports (anywhere in it, lazy imports too)."""
+    import ast
+    import pathlib
+
+    root = pathlib.Path(fitting.__file__).parent.parent
+    graph = {}
+    for path in root.rglob("*.py"):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        mod = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        package = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package[: len(package) - node.level + 1]
+                if node.module:
+                    deps.add(".".join(base + [node.module]))
+                else:
+                    deps.update(".".join(base + [a.name]) for a in node.names)
+        graph[mod] = deps
+    mods = set(graph)
+
+    def known(d):
+        while d and d not in mods:
+            d = d.rpartition(".")[0]
+        return d
+
+    # a package's __init__ that re-exports its own modules is not a cycle with them
+    return {m: {known(d) for d in ds} - {"", m} - {x for x in mods if x.startswith(m + ".")}
+            for m, ds in graph.items()}
+
+
+def test_no_import_cycles():
+    graph = _import_graph()
+    reach = {}
+    for m in graph:
+        seen, todo = set(), list(graph[m])
+        while todo:
+            x = todo.pop()
+            if x not in seen:
+                seen.add(x)
+                todo.extend(graph.get(x, ()))
+        reach[m] = seen
+    cycles = sorted({tuple(sorted((a, b))) for a in graph for b in reach[a] if a in reach.get(b, ())})
+    assert not cycles, cycles
+    assert {"brdffit.fitting.problem", "brdffit.results", "brdffit.models"} <= reach["brdffit.fitting.api"]
