@@ -15,29 +15,16 @@ jax.config.update("jax_enable_x64", True)
 
 
 def _cache_root() -> str | None:
-    """brdffit's cache folder (``BRDFFIT_CACHE_DIR``, else the user's cache), None when switched off."""
+    """brdffit's cache folder (``BRDFFIT_CACHE_DIR``, else the user's cache), None when switched off.
+
+    It holds compiled executables (:mod:`brdffit.aot`); JAX's own persistent
+    compilation cache is not used (a corrupt entry there warns on every run).
+    """
     if os.environ.get("BRDFFIT_NO_CACHE"):
         return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.environ.get("BRDFFIT_CACHE_DIR") or os.path.join(base, "brdffit")
 
-
-def _enable_compilation_cache() -> None:
-    """Persistent XLA cache in the user's cache folder: a second CLI run skips compilation."""
-    root = _cache_root()
-    if root is None:
-        return
-    path = os.path.join(root, "jax")
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:
-        return
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-_enable_compilation_cache()
 
 from .angles import to_dirs as spherical_to_dir  # noqa: E402
 from .errors import BrdfError  # noqa: E402
@@ -58,6 +45,7 @@ def __getattr__(name):
         "load_samples": ("io", "load_samples"),
         "render": ("render", "render"),
         "viewer": ("viewer", "viewer"),
+        "export": ("export", "export"),
     }
     if name in lazy:
         import importlib

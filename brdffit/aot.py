@@ -1,21 +1,33 @@
-"""Exported (ahead-of-time traced) solvers, kept on disk between processes.
+"""Compiled executables kept on disk between processes: a cold command skips tracing, lowering and compiling.
 
-JAX's persistent compilation cache skips XLA compilation in a new process,
-but not Python tracing, and tracing the variable-projection solver took
-about 3 s of a 5 s cold ``brdffit fit`` here (measured with cProfile).
-:func:`cached` therefore stores each jitted function as a serialized
-``jax.export.Exported`` (StableHLO) keyed by the function's name, the
-argument shapes and dtypes, the jax version and a hash of brdffit's own
-source, so a later process deserializes it instead of tracing it; its
-compilation is then a persistent-cache hit.  Any change to brdffit's code
-changes the key.  Only built-in models are cached (a user-defined model with
-a built-in's name must never hit a stale entry).
+A cold ``brdffit fit`` spent most of its time not computing but preparing
+code: tracing the solvers (3 s of 5 s, measured with cProfile), then lowering
+and compiling them again on every run even with JAX's persistent cache and
+exported StableHLO (0.6 s).  :class:`cached` therefore serializes each
+compiled executable (``jax.experimental.serialize_executable``) under a key
+made of the function's name, its argument signature (tree, shapes, dtypes,
+weak types) and :func:`runtime_key` (jax and jaxlib versions, backend and
+device, the CPU's features, ``XLA_FLAGS``, float64 mode and a hash of brdffit's
+own source), and a later process loads it in about a millisecond.
+
+The cache is safe to share and to lose: entries are written atomically (a
+reader never sees half a file; concurrent processes at worst compile twice);
+an entry that cannot be read, from a crash or another version, is replaced
+by a fresh compile, not warned about on every run (JAX's own persistent
+cache, measured here, warns and recompiles each time and never replaces it,
+so brdffit does not use it); a read-only or missing cache folder only makes
+every run compile, quietly.  ``BRDFFIT_CACHE_DIR`` moves the cache,
+``BRDFFIT_NO_CACHE=1`` turns it off.  The entries are pickles of XLA
+executables: like JAX's cache, a cache folder is trusted as the user's own.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import pickle
+import platform
 from pathlib import Path
 
 import jax
@@ -23,57 +35,168 @@ import jax
 from . import _cache_root
 
 
-def _source_hash() -> str:
-    h = hashlib.sha256(jax.__version__.encode())
+def _cpu_features() -> str:
+    """What the compiled code may use of this CPU: an executable built for another CPU must not load here."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@functools.lru_cache(maxsize=1)
+def runtime_key() -> str:
+    """Everything an executable depends on besides its own function and arguments."""
+    import jaxlib
+
+    h = hashlib.sha256()
+    dev = jax.devices()[0]
+    for part in (jax.__version__, jaxlib.__version__, jax.default_backend(), dev.device_kind, str(len(jax.devices())),
+                 _cpu_features(), os.environ.get("XLA_FLAGS", ""), str(jax.config.jax_enable_x64)):
+        h.update(part.encode())
+        h.update(b"\0")
     for p in sorted(Path(__file__).parent.rglob("*.py")):
-        h.update(p.name.encode())
+        h.update(str(p.relative_to(Path(__file__).parent)).encode())
         h.update(p.read_bytes())
-    return h.hexdigest()[:20]
+    return h.hexdigest()
 
 
-_SOURCE = None
+def signature(args) -> tuple:
+    """The argument signature an executable is specialised on (hashable, cheap)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return tree, tuple((getattr(a, "shape", ()), str(getattr(a, "dtype", type(a).__name__)),
+                        bool(getattr(a, "weak_type", False))) for a in leaves)
 
 
-def _key(name: str, sig) -> str:
-    global _SOURCE
-    if _SOURCE is None:
-        _SOURCE = _source_hash()
-    return hashlib.sha256(repr((name, str(sig[0]), sig[1], _SOURCE)).encode()).hexdigest()[:32]
+def folder() -> str | None:
+    root = _cache_root()
+    return None if root is None else os.path.join(root, "executables")
+
+
+_POOL = None
+
+
+def _pool():
+    """Two threads: XLA compiles and loads executables outside the GIL, so two run at once on two cores."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="brdffit-compile")
+    return _POOL
 
 
 class cached:
-    """Wrap a jitted function so that each argument signature is traced once per machine, not per process."""
+    """A jitted function whose compiled executables persist on disk, one per argument signature.
+
+    Call it with positional arguments (pytrees of arrays).  :meth:`prepare`
+    starts loading or compiling the executable for some arguments in the
+    background, so that a command can get several ready at once (measured: a
+    first fit's three compilations overlap on two cores).  ``enabled=False``
+    (or no cache folder) leaves it a plain jitted function.
+    """
 
     def __init__(self, name: str, fn, enabled: bool = True):
         self.name, self.fn = name, fn
-        root = _cache_root()
-        self.dir = None if (root is None or not enabled) else os.path.join(root, "export")
-        self._calls = {}
+        self.enabled = enabled
+        self._calls: dict = {}
 
     def __call__(self, *args):
-        if self.dir is None:
-            return self.fn(*args)
-        leaves, tree = jax.tree_util.tree_flatten(args)
-        sig = (tree, tuple((a.shape, a.dtype) for a in leaves))  # cheap, hashable: the in-process key
+        sig = signature(args)
         call = self._calls.get(sig)
         if call is None:
-            call = self._calls[sig] = self._load_or_export(_key(self.name, sig), args)
+            call = self._calls[sig] = self._load_or_compile(sig, args)
+        elif not callable(call):  # a future from prepare()
+            call = self._calls[sig] = call.result()
         return call(*args)
 
-    def _load_or_export(self, key, args):
-        from jax import export
+    def prepare(self, *args) -> None:
+        """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
+        sig = signature(args)
+        if sig not in self._calls:
+            shaped = jax.tree_util.tree_map(
+                lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
+                if hasattr(a, "shape") else a, args)
+            path = self._path(sig)
+            if path is not None and os.path.exists(path):
+                self._calls[sig] = _pool().submit(self._load_or_compile, sig, shaped, True)
+            else:  # trace and lower here (Python: the GIL), compile there (XLA: two at a time)
+                lowered = self.fn.lower(*shaped)
+                self._calls[sig] = _pool().submit(self._compile, lowered, path)
 
-        path = os.path.join(self.dir, key + ".bin")
+    def _path(self, sig) -> str | None:
+        root = folder() if self.enabled else None
+        if root is None:
+            return None
+        key = hashlib.sha256(repr((self.name, str(sig[0]), sig[1], runtime_key())).encode()).hexdigest()[:40]
+        return os.path.join(root, key + ".bin")
+
+    def _load_or_compile(self, sig, args, ahead: bool = False):
+        path = self._path(sig)
+        if path is None:
+            return self.fn.lower(*args).compile() if ahead else self.fn
+        from jax.experimental import serialize_executable as se
+
         try:
             with open(path, "rb") as f:
-                exp = export.deserialize(bytearray(f.read()))
-        except Exception:  # noqa: BLE001 - missing, truncated or from another jax: trace it anew
-            exp = export.export(self.fn)(*args)
+                payload, in_tree, out_tree, lapack = pickle.loads(f.read())
+            if lapack:  # its LAPACK kernels are registered when lowering would have run: do it now
+                from jax._src.lax import linalg
+
+                linalg.initialize_lapack()
+            return se.deserialize_and_load(payload, in_tree, out_tree)
+        except FileNotFoundError:
+            pass
+        except Exception:  # noqa: BLE001 - truncated, corrupt, or from another build: replaced below
+            pass
+        return self._compile(self.fn.lower(*args), path)
+
+    @staticmethod
+    def _compile(lowered, path):
+        """Compile, and keep the executable at ``path`` (None: nowhere)."""
+        compiled = lowered.compile()
+        if path is not None:
             try:
+                from jax.experimental import serialize_executable as se
+
                 from .atomic import write_bytes
 
-                os.makedirs(self.dir, exist_ok=True)
-                write_bytes(path, exp.serialize())
-            except OSError:
-                pass  # a read-only cache folder only costs the tracing
-        return jax.jit(exp.call)
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                lapack = "lapack" in compiled.as_text()
+                write_bytes(path, pickle.dumps((*se.serialize(compiled), lapack), protocol=pickle.HIGHEST_PROTOCOL))
+            except Exception:  # noqa: BLE001 - a read-only folder or an executable that cannot serialize: no cache
+                pass
+        return compiled
+
+
+def jit(name: str, static_argnames=(), enabled=lambda static: True):
+    """``functools.partial(jax.jit, static_argnames=...)`` with executables kept on disk.
+
+    Each combination of static arguments is its own :class:`cached` function,
+    named by ``name`` and the static values (a model by its name); ``enabled``
+    (static dict -> bool) says which combinations may be cached by name
+    (e.g. only built-in models).  Dynamic arguments are positional.
+    """
+    def wrap(fn):
+        table: dict = {}
+
+        @functools.wraps(fn)
+        def call(*args, **static):
+            key = tuple(sorted((k, _static_key(v)) for k, v in static.items()))
+            c = table.get(key)
+            if c is None:
+                c = table[key] = cached(f"{name}/{key}", jax.jit(functools.partial(fn, **static)), enabled(static))
+            return c(*args)
+
+        call.cache_clear = table.clear
+        return call
+
+    return wrap
+
+
+def _static_key(v):
+    name = getattr(v, "name", None)
+    return f"model:{name}" if name is not None and hasattr(v, "params") else repr(v)

@@ -1,5 +1,8 @@
 """``brdffit bench``: fits against a scipy baseline, MCMC, renderer and model throughput, in one run.
 
+(Over 400 lines: the grid of fits, the MCMC, renderer and throughput parts and the report writer
+are one command's sections, each short.)
+
 Everything is measured in one process, on synthetic data of known truth
 (:func:`brdffit.synth.generate`), and written to a folder: ``results.csv``
 (the fit grid, one row per configuration), ``mcmc.csv``, ``render.csv``,

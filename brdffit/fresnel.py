@@ -7,11 +7,13 @@ eta + i k, in the real-valued form of Born and Wolf, "Principles of Optics",
 section 14.2 (as written out in pbrt-v3, section 8.2.1, FrConductor).
 The conductors of one normal reflectance (the family that Gulbrandsen 2014,
 "Artist friendly metallic Fresnel", JCGT 3(4), parametrizes by an edge tint):
-:func:`iso_f0`.
+:func:`iso_f0`.  Dielectric: the exact unpolarized reflectance of a real index, with total internal
+reflection from the denser side (:func:`dielectric`, as Mitsuba 3's rough plastic uses it).
 """
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from .safe import clamp01, safe_sqrt
@@ -35,8 +37,14 @@ def conductor(eta, k, cos):
     s2 = 1.0 - c2
     e2, k2 = eta * eta, k * k
     t0 = e2 - k2 - s2
-    a2pb2 = safe_sqrt(t0 * t0 + 4.0 * e2 * k2)
-    a = safe_sqrt(0.5 * (a2pb2 + t0))
+    q = 4.0 * e2 * k2
+    a2pb2 = safe_sqrt(t0 * t0 + q)
+    # a^2 = (a2pb2 + t0) / 2, written without cancellation where t0 < 0 (= q / (2 (a2pb2 - t0))): as a sum it
+    # rounds to either side of 0 at k = 0, and XLA, which may evaluate it twice, then took both sides of
+    # safe_sqrt's mask at once (a = 1 instead of 0 under jit, F < 0 at eta 0.01, k 0)
+    neg = t0 < 0
+    den = jnp.where(neg, a2pb2 - t0, 1.0)
+    a = safe_sqrt(jnp.where(neg, 0.5 * q / den, 0.5 * (a2pb2 + t0)))
     t1 = a2pb2 + c2
     t2 = 2.0 * a * c
     rs = (t1 - t2) / (t1 + t2)
@@ -58,3 +66,22 @@ def iso_f0(r, k):
     k = np.minimum(np.asarray(k, float), 2.0 * np.sqrt(r) / (1.0 - r))
     disc = np.sqrt(np.maximum((1.0 + r) ** 2 - (1.0 - r) ** 2 * (1.0 + k * k), 0.0))
     return ((1.0 + r) - disc) / (1.0 - r), ((1.0 + r) + disc) / (1.0 - r)
+
+
+def dielectric(eta, cos):
+    """Unpolarized Fresnel reflectance of a dielectric interface, and the cosine of the transmitted ray.
+
+    Light arrives from the side of the normal (``cos`` >= 0) onto a medium of relative index ``eta``
+    (below 1: from the denser side, with total internal reflection past the critical angle):
+    cos_t^2 = 1 - (1 - cos^2) / eta^2, a_s = (cos - eta cos_t) / (cos + eta cos_t),
+    a_p = (cos_t - eta cos) / (cos_t + eta cos), F = (a_s^2 + a_p^2) / 2 (Born and Wolf, Principles of
+    Optics, 1.5.2, eqs. 21a-b; as Mitsuba 3 writes it, include/mitsuba/render/fresnel.h, ``fresnel``).
+    Returns ``(F, cos_t)`` with cos_t >= 0 (0 under total internal reflection, where F = 1).
+    """
+    c = clamp01(cos)
+    ct = safe_sqrt(1.0 - (1.0 - c * c) / (eta * eta))
+    d_s, d_p = c + eta * ct, ct + eta * c
+    ok_s, ok_p = d_s > 0, d_p > 0  # both 0 only at grazing incidence from the denser side: F = 1
+    a_s = jnp.where(ok_s, (c - eta * ct) / jnp.where(ok_s, d_s, 1.0), 1.0)
+    a_p = jnp.where(ok_p, (ct - eta * c) / jnp.where(ok_p, d_p, 1.0), 1.0)
+    return 0.5 * (a_s * a_s + a_p * a_p), ct

@@ -36,7 +36,8 @@ import numpy as np
 
 from .errors import BrdfError, OptionError
 from .fitting.problem import Spec, predict, prepare_data, residuals
-from .models import Model, get_model
+from .aot import cached
+from .models import Model, get_model, is_builtin
 from .params import Layout
 from .results import Chain, Posterior
 
@@ -147,12 +148,14 @@ def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
         out = ll + lp
         return jnp.where(inside & jnp.isfinite(out), out, -jnp.inf)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))
+    return cached(f"mcmc/logprob/{spec.key}/{noise_scale}/{likelihood}/{','.join(kinds)}",
+                  jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model))
 
 
 @functools.lru_cache(maxsize=None)
 def _predict_fn(spec):
-    return jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None)))
+    return cached(f"mcmc/predict/{spec.key}", jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None))),
+                  enabled=is_builtin(spec.model))
 
 
 class _Problem:
@@ -239,32 +242,56 @@ def _diagnostics(sampler, steps):
     return tau, burn, thin, long_enough, msg
 
 
+def _arviz_diagnostics(chain: Chain) -> dict:
+    """R-hat and the bulk and tail effective sample sizes of each column after burn-in, computed by ArviZ
+    (one ArviZ chain per walker): ``rhat``, ``ess_bulk``, ``ess_tail``, lists in the order of the labels.
+    emcee's integrated autocorrelation time (above) stays: ArviZ does not compute that quantity."""
+    from .export.arviz import diagnostics
+
+    return diagnostics(chain.get_chain(chain.burn_in))
+
+
 #: with steps=None: check the chain every CHECK_EVERY steps, stop at 50 autocorrelation times (and a tau
 #: estimate that changed less than 1%, emcee's own recipe), or at MAX_STEPS
 CHECK_EVERY, MAX_STEPS = 500, 20000
 
 
 class _Interrupt:
-    """SIGINT as a flag while emcee runs: its wrapper of the log-probability would print the parameters and a
-    traceback if the exception were raised inside it; the loop raises KeyboardInterrupt between steps instead."""
+    """SIGINT and SIGTERM as flags while emcee runs: its wrapper of the log-probability prints the parameters
+    and a traceback when an exception rises inside it; the loop re-delivers the signal between steps instead."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
 
     def __enter__(self):
         import signal
         import threading
 
-        self.hit, self.old = False, None
+        self.hit, self.old = None, {}
         if threading.current_thread() is threading.main_thread():
-            self.old = signal.signal(signal.SIGINT, self._flag)
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self.old[sig] = signal.signal(sig, self._flag)
         return self
 
-    def _flag(self, *_):
-        self.hit = True
+    def _flag(self, signum, frame):
+        self.hit = signum
+
+    def deliver(self):
+        """Raise what the signal would have raised, outside emcee's wrapper."""
+        import signal
+
+        old = self.old.get(self.hit)
+        self.__exit__()
+        if callable(old):
+            old(self.hit, None)
+        raise KeyboardInterrupt if self.hit == signal.SIGINT else SystemExit(128 + int(self.hit))
 
     def __exit__(self, *exc):
         import signal
 
-        if self.old is not None:
-            signal.signal(signal.SIGINT, self.old)
+        for sig, old in self.old.items():
+            signal.signal(sig, old)
+        self.old = {}
         return False
 
 
@@ -276,8 +303,8 @@ def _run(sampler, p0, steps, progress):
     old_tau = np.inf
     with _Interrupt() as stop:
         for _ in sampler.sample(p0, iterations=limit, progress=progress):
-            if stop.hit:
-                raise KeyboardInterrupt
+            if stop.hit is not None:
+                stop.deliver()
             it = sampler.iteration
             if steps is None and it % CHECK_EVERY == 0:
                 tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
@@ -295,7 +322,8 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
     times long (checked every 500 steps; at most 20,000).  Its ``summary`` is
     {param: {mean, std, q2.5, q16, q50, q84, q97.5}} (lists per channel for
     colour parameters), ``mcmc`` the diagnostics (walkers, steps, burn_in, thin,
-    acceptance_fraction, autocorr_time, long_enough, message), ``chain`` the
+    acceptance_fraction, autocorr_time, long_enough, message; rhat, ess_bulk and ess_tail per label,
+    by ArviZ), ``chain`` the
     :class:`~brdffit.results.Chain` (written beside the fit file by
     :func:`~brdffit.results.save_fit`).
     """
@@ -322,6 +350,7 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
     tau, burn, thin, long_enough, msg = _diagnostics(sampler, steps)
     chain = Chain(sampler.get_chain(), sampler.get_log_prob(), prob.labels, prob.x_fit, burn, thin)
     mcmc = {"walkers": int(walkers), "steps": int(steps), "burn_in": int(burn), "thin": int(thin),
+            **_arviz_diagnostics(chain),
             "acceptance_fraction": float(np.mean(sampler.acceptance_fraction)),
             "autocorr_time": [float(t) if np.isfinite(t) else None for t in tau],
             "long_enough": long_enough, "message": msg, "likelihood": likelihood,

@@ -90,3 +90,121 @@ def ggx_d_isotropic_remapped(g: Local, roughness):
     # the backward pass never divides a large cotangent by a2^2 (which overflows float32).
     q = (g.hx**2 + g.hy**2) * (1.0 / a2) + g.hz**2
     return 1.0 / (math.pi * a2 * q * q)
+
+
+# --- separable Smith masking, as Mitsuba 3 and pbrt evaluate it ------------------------------------
+# Walter et al. 2007, eq. 23 (separable G = G1(wi) G1(wo)), eq. 34 (GGX G1), eq. 27 (the rational Beckmann
+# approximation); as written in Mitsuba 3, include/mitsuba/render/microfacet.h, MicrofacetDistribution::smith_g1.
+
+def ggx_g1(x, y, cos, ax, ay):
+    """Smith G1 of GGX: 2 / (1 + sqrt(1 + tan^2(theta) alpha(phi)^2)) = 2 cos / (cos + S),
+    S = sqrt(cos^2 + ax^2 x^2 + ay^2 y^2) (the same S as :func:`ggx_v`); 1 at normal incidence."""
+    s = safe_sqrt(cos**2 + (ax * x) ** 2 + (ay * y) ** 2)
+    return 2.0 * cos / (cos + s)
+
+
+def ggx_v_separable(g: Local, ax, ay):
+    """Separable Smith G1(wi) G1(wo) / (4 cos_i cos_o) for GGX: 1 / ((ci + S(wi)) (co + S(wo)))."""
+    si = safe_sqrt(g.ci**2 + (ax * g.ix) ** 2 + (ay * g.iy) ** 2)
+    so = safe_sqrt(g.co**2 + (ax * g.ox) ** 2 + (ay * g.oy) ** 2)
+    return 1.0 / ((g.ci + si) * (g.co + so))
+
+
+#: Walter et al. 2007, eq. 27: G1 = (3.535 a + 2.181 a^2) / (1 + 2.276 a + 2.577 a^2) for a < 1.6, else 1
+BECKMANN_G1_RATIONAL = (3.535, 2.181, 2.276, 2.577, 1.6)
+
+
+def beckmann_g1_rational(x, y, cos, ax, ay):
+    """Mitsuba's Beckmann G1: Walter's rational approximation (< 0.35% from the exact Smith G1), with
+    a = cos / sqrt(ax^2 x^2 + ay^2 y^2) = 1 / (alpha(phi) tan(theta)); 1 at normal incidence."""
+    c1, c2, c3, c4, top = BECKMANN_G1_RATIONAL
+    r = safe_sqrt((ax * x) ** 2 + (ay * y) ** 2)
+    ok = r * top > cos  # a < 1.6 (and r > 0)
+    a = cos / jnp.where(ok, r, 1.0)
+    g1 = (c1 * a + c2 * a * a) / (1.0 + c3 * a + c4 * a * a)
+    return jnp.where(ok, g1, 1.0)
+
+
+def beckmann_v_separable(g: Local, ax, ay):
+    """Separable G1(wi) G1(wo) / (4 cos_i cos_o) with :func:`beckmann_g1_rational` (Mitsuba's Beckmann)."""
+    gi = beckmann_g1_rational(g.ix, g.iy, g.ci, ax, ay)
+    go = beckmann_g1_rational(g.ox, g.oy, g.co, ax, ay)
+    return 0.25 * (gi / g.ci) * (go / g.co)
+
+
+def mitsuba_d_cutoff(d, hz):
+    """Mitsuba's guard on D: 0 where D cos(theta_h) <= 1e-20 (MicrofacetDistribution::eval)."""
+    return jnp.where(d * hz > 1e-20, d, 0.0)
+
+
+# --- visible-normal sampling (Heitz and d'Eon 2014), as a deterministic map of a 2D sample ---------------
+# Used where a renderer integrates its own lobe numerically (Mitsuba's rough plastic tables): the same
+# nodes through the same map give the same numbers.  Heitz and d'Eon 2014, "Importance sampling
+# microfacet-based BSDFs using the distribution of visible normals", EGSR, section 4 (stretch, sample the
+# alpha = 1 slopes, rotate, unstretch); Jakob 2014, "An improved visible normal sampling routine for the
+# Beckmann distribution" (the Newton inversion); Heitz 2017, "A simpler and exact sampling routine for the
+# GGX distribution of visible normals" (GGX); as written in Mitsuba 3's microfacet.h (sample_visible_11).
+
+def _concentric_disk(u1, u2):
+    """Shirley and Chiu 1997's concentric map of [0, 1]^2 to the unit disk (Dave Cline's branch-free form)."""
+    x, y = 2.0 * u1 - 1.0, 2.0 * u2 - 1.0
+    swap = jnp.abs(x) < jnp.abs(y)
+    r = jnp.where(swap, y, x)
+    rp = jnp.where(swap, x, y)
+    zero = r == 0
+    phi = 0.25 * math.pi * rp / jnp.where(zero, 1.0, r)
+    phi = jnp.where(swap, 0.5 * math.pi - phi, phi)
+    phi = jnp.where(zero, 0.0, phi)
+    return r * jnp.cos(phi), r * jnp.sin(phi)
+
+
+def _ggx_visible_slopes_11(cos, u1, u2):
+    """Slopes of a visible normal of the alpha = 1 GGX distribution seen from ``cos`` (Heitz 2017)."""
+    px, py = _concentric_disk(u1, u2)
+    s = 0.5 * (1.0 + cos)
+    py = safe_sqrt(1.0 - px * px) * (1.0 - s) + py * s
+    z = safe_sqrt(1.0 - px * px - py * py)
+    sin = safe_sqrt(1.0 - cos * cos)
+    norm = 1.0 / (sin * py + cos * z)
+    return (cos * py - sin * z) * norm, px * norm
+
+
+def _beckmann_visible_slopes_11(cos, u1, u2):
+    """Slopes of a visible normal of the alpha = 1 Beckmann distribution seen from ``cos`` (Jakob 2014:
+    a first guess exact at grazing incidence, then three Newton steps on the CDF in the erf domain)."""
+    from jax.scipy.special import erf, erfinv
+
+    tan = safe_sqrt(1.0 - cos * cos) / cos
+    tan = jnp.maximum(tan, tiny(tan))  # normal incidence: cot is large and finite, erf(cot) = 1
+    cot = 1.0 / tan
+    top = erf(cot)
+    u1 = jnp.clip(u1, 1e-6, 1.0 - 1e-6)
+    u2 = jnp.clip(u2, 1e-6, 1.0 - 1e-6)
+    x = top - (top + 1.0) * erf(jnp.sqrt(-jnp.log(u1)))
+    u1 = u1 * (1.0 + top + tan * safe_exp_neg(cot * cot) / SQRT_PI)
+    for _ in range(3):
+        slope = erfinv(x)
+        value = 1.0 + x + tan * safe_exp_neg(slope * slope) / SQRT_PI - u1
+        x = x - value / (1.0 - slope * tan)
+    return erfinv(x), erfinv(2.0 * u2 - 1.0)
+
+
+def sample_visible_normal(beckmann: bool, wx, wy, wz, ax, ay, u1, u2):
+    """The visible normal m (mx, my, mz) seen from w for the 2D sample (u1, u2) in (0, 1)^2.
+
+    Stretch w by (ax, ay), sample the alpha = 1 slopes, rotate back to w's azimuth and unstretch.
+    """
+    sx, sy = ax * wx, ay * wy
+    n = jnp.sqrt(sx * sx + sy * sy + wz * wz)
+    sx, sy, sz = sx / n, sy / n, wz / n
+    s2 = sx * sx + sy * sy
+    ok = s2 > 4.0 * float(jnp.finfo(jnp.result_type(s2)).eps)
+    inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, s2, 1.0)), 0.0)
+    cphi = jnp.where(ok, jnp.clip(sx * inv, -1.0, 1.0), 1.0)
+    sphi = jnp.where(ok, jnp.clip(sy * inv, -1.0, 1.0), 0.0)
+    slopes = _beckmann_visible_slopes_11 if beckmann else _ggx_visible_slopes_11
+    px, py = slopes(sz, u1, u2)
+    tx = (cphi * px - sphi * py) * ax
+    ty = (sphi * px + cphi * py) * ay
+    n = jnp.sqrt(tx * tx + ty * ty + 1.0)
+    return -tx / n, -ty / n, 1.0 / n

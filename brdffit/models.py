@@ -1,5 +1,8 @@
 """The analytic BRDF models: one implementation, used by fitter, sampler and renderer.
 
+(Over 400 lines: every formula of the registry in one module, each model a short function beside its
+parameter declaration; the shared parameter specs and the registry read best with the models that use them.)
+
 Each model is a pure function ``f(p, g)`` of a parameter dict ``p`` and a
 :class:`~brdffit.geometry.Local` frame ``g``, plus a parameter spec.  The
 conventions are those of :mod:`brdffit.geometry`: BRDF in 1/sr without the
@@ -35,6 +38,7 @@ ROLES = {
     "ior": "complex index of refraction (eta or k)",
     "roughness": "roughness or slope width (a roughness map scales it)",
     "exponent": "lobe exponent (sharpness: the inverse of a roughness)",
+    "metallic": "metalness in [0, 1]: blends a dielectric and a metal lobe (a metallic map scales it)",
 }
 
 
@@ -581,3 +585,272 @@ def as_param_arrays(model: Model, params: Mapping, dtype=np.float64) -> dict[str
             raise BrdfError(f"parameter '{name}' = {value} is outside its bounds [{spec.lower:g}, {spec.upper:g}]")
         out[name] = arr
     return out
+
+
+# =====================================================================================================
+# --- the renderers' own BRDFs (issue #16): fitted with these, an export evaluates the same f ---------
+# =====================================================================================================
+# Each model below is a renderer's BRDF as that renderer evaluates it, so that `brdffit export` writes a
+# material the renderer reproduces exactly (tests/test_export.py compares with Mitsuba itself).  Models of
+# other renderers' formulas, with other names for the same parameters, stay separate from brdffit's own.
+
+# --- glTF 2.0 -----------------------------------------------------------------------------------------
+_GLTF_CITE = ("Khronos Group 2021, 'glTF 2.0 Specification', Appendix B: B.2.3 (metal and dielectric), "
+              "B.3.2 (GGX D, height-correlated Smith V), B.3.4 (Schlick Fresnel, fresnel_mix), B.3.5 (the "
+              "complete model); Burley 2012, 'Physically-based shading at Disney' (alpha = roughness^2)")
+GLTF_DIELECTRIC_F0 = 0.04
+
+
+def _gltf_brdf(c, metallic, spec, w, f0, f90):
+    """glTF's mix of a dielectric and a metal lobe sharing the specular microfacet term ``spec`` = V D.
+
+    dielectric = F_d spec + (1 - F_d) c / pi with F_d = f0 + (f90 - f0) w (fresnel_mix);
+    metal = (c + (1 - c) w) spec (conductor_fresnel); material = mix(dielectric, metal, metallic);
+    w = (1 - |V.H|)^5.
+    """
+    fd = f0 + (f90 - f0) * w
+    dielectric = fd * spec + (1.0 - fd) * c * INV_PI
+    metal = (c + (1.0 - c) * w) * spec
+    return (1.0 - metallic) * dielectric + metallic * metal
+
+
+_BASE_COLOR = Param("base_color", 0.0, 1.0, 0.5, per_channel=True, role="diffuse", affine=True,
+                    doc="base colour: the diffuse albedo of the dielectric and f0 of the metal (baseColorFactor)")
+_METALLIC = Param("metallic", 0.0, 1.0, 0.0, role="metallic", doc="metalness (metallicFactor)")
+#: roughness from 1e-3 (alpha 1e-6, a mirror): the specification asks for a floor, and float32 gradients
+#: of D V at grazing mirror pairs overflow below it
+_GLTF_ROUGHNESS = Param("roughness", 1e-3, 1.0, 0.5, role="roughness", log_scale=True,
+                        doc="perceptual roughness; alpha = roughness^2 (roughnessFactor)")
+
+
+def _gltf_terms(g, r):
+    """(spec, w): glTF's specular microfacet term V D at alpha = r^2 and Schlick's weight (1 - |V.H|)^5."""
+    a = r * r
+    return microfacet.ggx_d_isotropic_remapped(g, r) * microfacet.ggx_v(g, a, a), fresnel.schlick_weight(g.hdot)
+
+
+def _gltf_affine(p, g):
+    """glTF with metallic per channel and base_color x metallic as its own colour ``metal``: affine in
+    (base_color, metal, metallic), f = c (1 - F)/pi + F spec + metal ((1 - w) spec - (1 - F)/pi) + m (w - F) spec."""
+    spec, w = _gltf_terms(g, p["roughness"])
+    fd = GLTF_DIELECTRIC_F0 + (1.0 - GLTF_DIELECTRIC_F0) * w
+    return (p["base_color"] * (1.0 - fd) * INV_PI + fd * spec
+            + p["metal"] * ((1.0 - w) * spec - (1.0 - fd) * INV_PI) + p["metallic"] * (w - fd) * spec)
+
+
+def _gltf_starts(p: Mapping) -> list[dict]:
+    """glTF starts from the affine surrogate's optimum: its mean metalness, and a pure dielectric and metal."""
+    c, v, m = (np.clip(np.asarray(p[k], float), 0.0, 1.0) for k in ("base_color", "metal", "metallic"))
+    mean = float(np.clip(np.mean(m), 0.0, 1.0))
+    metal_c = np.clip(v / max(mean, 1e-3), 0.0, 1.0)
+    return [{"base_color": metal_c if mean > 0.5 else c, "metallic": mean, "roughness": p["roughness"]},
+            {"base_color": c, "metallic": 0.0, "roughness": p["roughness"]},
+            {"base_color": np.clip(v, 0.0, 1.0), "metallic": 1.0, "roughness": p["roughness"]}]
+
+
+_GLTF_AFFINE = _hidden(Model(
+    "gltf~affine",
+    (_BASE_COLOR, Param("metal", 0.0, 1.0, 0.0, per_channel=True, role="specular", affine=True,
+                        doc="base_color x metallic"),
+     Param("metallic", 0.0, 1.0, 0.0, per_channel=True, role="metallic", affine=True, doc="metalness per channel"),
+     _GLTF_ROUGHNESS),
+    _gltf_affine, _GLTF_CITE, doc=(_gltf_affine.__doc__ or "").strip(), energy_conserving=False))
+
+
+@model("gltf", [_BASE_COLOR, _METALLIC, _GLTF_ROUGHNESS], _GLTF_CITE, energy_conserving=False,
+       surrogate=Surrogate(_GLTF_AFFINE, _gltf_starts))
+def gltf(p, g):
+    """The glTF 2.0 metallic-roughness BRDF as its specification writes it (Appendix B.3.5):
+    mix(dielectric, metal, metallic) with spec = V D (GGX, alpha = roughness^2, height-correlated Smith V),
+    dielectric = F spec + (1 - F) base_color / pi, F = 0.04 + 0.96 (1 - |V.H|)^5,
+    metal = (base_color + (1 - base_color) (1 - |V.H|)^5) spec.
+    Not energy-conserving: the specification says so of its diffuse-specular mix (Appendix B.4).
+    """
+    spec, w = _gltf_terms(g, p["roughness"])
+    return _gltf_brdf(p["base_color"], p["metallic"], spec, w, GLTF_DIELECTRIC_F0, 1.0)
+
+
+_GLTF_EXT_CITE = (_GLTF_CITE + "; Khronos extensions KHR_materials_ior (dielectric f0 = ((ior - 1) / (ior + 1))^2), "
+                  "KHR_materials_specular (f0 scaled by specularFactor, f90 = specularFactor), "
+                  "KHR_materials_anisotropy (alpha_t = mix(roughness^2, 1, strength^2), alpha_b = roughness^2)")
+
+
+def _gltf_ext(p, g):
+    """glTF with KHR_materials_ior, KHR_materials_specular (specularFactor, white specularColor) and
+    KHR_materials_anisotropy (strength, along the tangent): an export target, not listed."""
+    a = p["roughness"] ** 2
+    at = a + (1.0 - a) * p["anisotropy"] ** 2
+    spec = microfacet.ggx_d(g, at, a) * microfacet.ggx_v(g, at, a)
+    f0 = ((p["ior"] - 1.0) / (p["ior"] + 1.0)) ** 2 * p["specular"]
+    return _gltf_brdf(p["base_color"], p["metallic"], spec, fresnel.schlick_weight(g.hdot), f0, p["specular"])
+
+
+#: the glTF material with the extensions the exporter may need (KHR_materials_ior, _specular, _anisotropy)
+GLTF_EXT = _hidden(Model(
+    "gltf~ext",
+    (_BASE_COLOR, _METALLIC, _GLTF_ROUGHNESS,
+     Param("ior", 1.0, 3.0, 1.5, role="ior", doc="index of refraction of the dielectric (KHR_materials_ior)"),
+     Param("specular", 0.0, 1.0, 1.0, role="specular", doc="specularFactor (KHR_materials_specular)"),
+     Param("anisotropy", 0.0, 1.0, 0.0, role="roughness", doc="anisotropyStrength (KHR_materials_anisotropy)")),
+    _gltf_ext, _GLTF_EXT_CITE, doc=(_gltf_ext.__doc__ or "").strip(), energy_conserving=False, anisotropic=True))
+
+
+# --- Mitsuba 3 -----------------------------------------------------------------------------------------
+_MI_CITE = ("Jakob et al. 2022, Mitsuba 3 renderer, src/bsdfs/{}.cpp and include/mitsuba/render/microfacet.h; "
+            "Walter et al. 2007, 'Microfacet models for refraction through rough surfaces', eq. 20 (BRDF), "
+            "eqs. 25 and 33 (D), eq. 23 (separable G), {}")
+_MI_G1 = {False: "eq. 34 (GGX G1)", True: "eq. 27 (rational Beckmann G1)"}
+
+
+def _mi_dist(beckmann):
+    """(D, G1(wi) G1(wo) / (4 ci co)) of Mitsuba's microfacet distribution, with its guard on D."""
+    d = microfacet.beckmann_d if beckmann else microfacet.ggx_d
+    v = microfacet.beckmann_v_separable if beckmann else microfacet.ggx_v_separable
+    return (lambda g, ax, ay: microfacet.mitsuba_d_cutoff(d(g, ax, ay), g.hz)), v
+
+
+def _mi_conductor(name, beckmann):
+    dist, vis = _mi_dist(beckmann)
+    shape = [_alpha("alpha_u", 0.1, "roughness (RMS slope) along the tangent"),
+             _alpha("alpha_v", 0.1, "roughness (RMS slope) along the bitangent")]
+
+    def schlick_fn(p, g):
+        return dist(g, p["alpha_u"], p["alpha_v"]) * vis(g, p["alpha_u"], p["alpha_v"]) * fresnel.schlick(
+            p["f0"], g.hdot)
+
+    sur = _hidden(Model(name + "~schlick", (F0, *shape), schlick_fn, "Schlick 1994, eq. 15 (the fitter's surrogate)",
+                        doc="Mitsuba's rough conductor lobe with Schlick's f0: the surrogate fitted first.",
+                        anisotropic=True))
+    params = [Param("eta", 0.01, 10.0, 0.2, per_channel=True, doc="real part of the complex IOR (eta)", role="ior"),
+              Param("k", 0.0, 10.0, 3.0, per_channel=True, doc="imaginary part of the complex IOR (k)", role="ior"),
+              *shape]
+
+    def fn(p, g):
+        ax, ay = p["alpha_u"], p["alpha_v"]
+        return dist(g, ax, ay) * vis(g, ax, ay) * fresnel.conductor(p["eta"], p["k"], g.hdot)
+
+    dname = "Beckmann" if beckmann else "GGX"
+    fn.__doc__ = (
+        f"Mitsuba 3's roughconductor with distribution '{dname.lower()}', as Mitsuba evaluates it:\n"
+        f"D(h) G1(wi) G1(wo) F(h.wi) / (4 cos_i cos_o), anisotropic {dname} D (0 where D cos_h <= 1e-20),\n"
+        f"the separable Smith G1 ({'Walter et al. rational approximation' if beckmann else 'exact'}), the exact\n"
+        "conductor Fresnel of eta + i k; specular_reflectance 1.  Exported as <bsdf type=\"roughconductor\">."
+    )
+    return model(name, params, _MI_CITE.format("roughconductor", _MI_G1[beckmann]) +
+                 "; Fresnel: Born and Wolf, Principles of Optics, 14.2", anisotropic=True,
+                 surrogate=Surrogate(sur, conductor_starts))(fn)
+
+
+MITSUBA_ROUGHCONDUCTOR = _mi_conductor("mitsuba_roughconductor", False)
+MITSUBA_ROUGHCONDUCTOR_BECKMANN = _mi_conductor("mitsuba_roughconductor_beckmann", True)
+
+#: roughplastic's defaults: int_ior 'polypropylene', ext_ior 'air' (Mitsuba's include/mitsuba/render/ior.h)
+MI_PLASTIC_INT_IOR, MI_PLASTIC_EXT_IOR = 1.49, 1.000277
+#: entries of roughplastic's transmittance table over cos(theta) in [0, 1] (MI_ROUGH_TRANSMITTANCE_RES)
+MI_PLASTIC_RES = 64
+#: upper bound of roughplastic's kd = diffuse_reflectance / (1 - Ri): 1 / (1 - Ri) is 1.13-2.39 over
+#: alpha in [1e-4, 1] (GGX and Beckmann, measured with mitsuba_plastic_internal_reflectance)
+MI_PLASTIC_KD_MAX = 2.5
+
+
+def _mi_g1(beckmann, x, y, z, ax, ay, dot_m):
+    """Mitsuba's smith_g1 of any direction (above or below): |z| as the cosine, 0 on the back of m."""
+    g1 = (microfacet.beckmann_g1_rational if beckmann else microfacet.ggx_g1)(x, y, jnp.abs(z), ax, ay)
+    return jnp.where(dot_m * z > 0, g1, 0.0)
+
+
+def _mi_plastic_integral(beckmann, alpha, eta, transmit: bool):
+    """Mitsuba's eval_transmittance / eval_reflectance over its 64 cosines: (64,) values.
+
+    The quadrature is Mitsuba's: visible normals m for an n x n Gauss-Legendre grid of 2D samples
+    (n = 32 for eta > 1, 128 otherwise), each weighted by G1 of the refracted (1 - F) or reflected (F)
+    direction, summed with the product weights / 4.  ``alpha``: a scalar; ``eta``: a number.
+    """
+    dt = jnp.asarray(alpha).dtype  # float32 stays float32; a Python number is the default float
+    n = 32 if eta > 1 else 128
+    nodes, weights = np.polynomial.legendre.leggauss(n)
+    u1, u2 = (jnp.asarray(a.reshape(1, -1), dt) for a in np.meshgrid(0.5 * nodes + 0.5, 0.5 * nodes + 0.5))
+    w = jnp.asarray(0.25 * np.outer(weights, weights).reshape(1, -1), dt)
+    mu = np.maximum(1e-6, np.linspace(0.0, 1.0, MI_PLASTIC_RES))[:, None]
+    wx, wz = jnp.asarray(np.sqrt(1.0 - mu * mu), dt), jnp.asarray(mu, dt)
+    mx, my, mz = microfacet.sample_visible_normal(beckmann, wx, 0.0, wz, alpha, alpha, u1, u2)
+    c = wx * mx + wz * mz
+    f, ct = fresnel.dielectric(eta, c)
+    if transmit:
+        t = c / eta - ct  # refract(wi, m): m (c eta_ti + cos_t) - wi eta_ti, with cos_t = -ct (into the surface)
+        ox, oy, oz = mx * t - wx / eta, my * t, mz * t - wz / eta
+        val, ok = 1.0 - f, oz * wz < 0
+    else:
+        ox, oy, oz = 2.0 * c * mx - wx, 2.0 * c * my, 2.0 * c * mz - wz
+        val, ok = f, oz > 0
+    g1 = _mi_g1(beckmann, ox, oy, oz, alpha, alpha, ox * mx + oy * my + oz * mz)
+    return jnp.sum(jnp.where(ok, g1 * val, 0.0) * w, axis=-1)
+
+
+def mitsuba_plastic_transmittance(beckmann: bool, alpha, eta=MI_PLASTIC_INT_IOR / MI_PLASTIC_EXT_IOR):
+    """roughplastic's external transmittance table (..., 64) for ``alpha`` (any shape), over the cosines
+    max(1e-6, linspace(0, 1, 64)), as Mitsuba computes it (RoughPlastic::parameters_changed)."""
+    def one(a):
+        return _mi_plastic_integral(beckmann, jnp.maximum(a, 1e-4), eta, True)  # alpha >= 1e-4: configure()
+
+    return jnp.vectorize(one, signature="()->(n)")(jnp.asarray(alpha))
+
+
+def mitsuba_plastic_internal_reflectance(beckmann: bool, alpha, eta=MI_PLASTIC_INT_IOR / MI_PLASTIC_EXT_IOR):
+    """roughplastic's internal diffuse reflectance for ``alpha`` (any shape): 2 mean(R(mu) mu) over the same
+    64 cosines, R the rough interface's reflectance from inside (relative index 1 / eta), as Mitsuba
+    computes it.  Not smooth in alpha at the 1e-4 level: its 128 x 128 nodes cross the critical angle."""
+    mu = np.maximum(1e-6, np.linspace(0.0, 1.0, MI_PLASTIC_RES))
+
+    def one(a):
+        r = _mi_plastic_integral(beckmann, jnp.maximum(a, 1e-4), 1.0 / eta, False)
+        return 2.0 * jnp.mean(r * jnp.asarray(mu, r.dtype))
+
+    return jnp.vectorize(one)(jnp.asarray(alpha))
+
+
+def _lerp_table(table, cos):
+    """RoughPlastic::lerp_gather: linear interpolation of a table over [0, 1] at ``cos``."""
+    x = cos * (MI_PLASTIC_RES - 1)
+    i = jnp.minimum(jnp.floor(x), MI_PLASTIC_RES - 2).astype(jnp.int32)
+    t = x - i
+    return table[i] * (1.0 - t) + table[i + 1] * t
+
+
+def _mi_plastic(name, beckmann):
+    dist, vis = _mi_dist(beckmann)
+    eta = MI_PLASTIC_INT_IOR / MI_PLASTIC_EXT_IOR
+    params = [Param("kd", 0.0, MI_PLASTIC_KD_MAX, 0.5, per_channel=True, role="diffuse", affine=True,
+                    doc="diffuse_reflectance / (1 - Ri): the substrate's albedo after the coating's internal "
+                        "reflections (the export writes diffuse_reflectance = kd (1 - Ri(alpha)))"),
+              _alpha("alpha", 0.1, "roughness (RMS slope) of the dielectric coating")]
+
+    def fn(p, g):
+        a = p["alpha"]
+        spec = dist(g, a, a) * vis(g, a, a) * fresnel.dielectric(eta, g.hdot)[0]
+        table = mitsuba_plastic_transmittance(beckmann, a, eta)
+        lerp = jnp.vectorize(_lerp_table, signature="(n),()->()")
+        return spec + p["kd"] * (INV_PI / (eta * eta)) * lerp(table, g.ci) * lerp(table, g.co)
+
+    dname = "Beckmann" if beckmann else "GGX"
+    fn.__doc__ = (
+        f"Mitsuba 3's roughplastic with distribution '{dname.lower()}' and its defaults (int_ior 1.49, ext_ior\n"
+        "1.000277, nonlinear false, specular_reflectance 1), as Mitsuba evaluates it:\n"
+        "D G1(wi) G1(wo) F_dielectric(h.wi) / (4 cos_i cos_o) + kd T(cos_i) T(cos_o) / (pi eta^2),\n"
+        "kd = diffuse_reflectance / (1 - Ri), with Mitsuba's terms integrated as Mitsuba integrates them\n"
+        "(visible normals, Gauss-Legendre): T the rough interface's transmittance over 64 cosines (made again at\n"
+        "each alpha, 65,536 lobe evaluations) and Ri its internal diffuse reflectance.  kd is fitted rather than\n"
+        "diffuse_reflectance because Mitsuba's Ri jitters with alpha at the 1e-4 level (its nodes cross the\n"
+        "critical angle): the export divides it out exactly, and the fitted f stays smooth in alpha."
+    )
+    cite = _MI_CITE.format("roughplastic", _MI_G1[beckmann]) + (
+        "; Weidlich and Wilkie 2007, 'Arbitrarily layered micro-facet surfaces' (the diffuse transmittance); "
+        "Fresnel: Born and Wolf, Principles of Optics, 1.5.2")
+    return model(name, params, cite, energy_conserving=False)(fn)
+
+
+MITSUBA_ROUGHPLASTIC = _mi_plastic("mitsuba_roughplastic", False)
+MITSUBA_ROUGHPLASTIC_BECKMANN = _mi_plastic("mitsuba_roughplastic_beckmann", True)
+
+# the models above ship with brdffit: their compiled solvers may be cached on disk by name
+_BUILTIN.update({n: m for n, m in _REGISTRY.items() if n not in _BUILTIN})

@@ -17,16 +17,20 @@ import re
 
 from .errors import OptionError, ResourceError
 
-#: bytes per (sample, channel) of one fit start: the Jacobian and its tangents in float64, per parameter
-FIT_BYTES_PER_VALUE_PARAM = 8 * 6
-#: bytes per (sample, channel) of one start, whatever the parameter count: residuals, basis, data
-FIT_BYTES_PER_VALUE = 8 * 40
-#: bytes per generated (sample, channel): directions, values, noise draws and the model's temporaries
-GENERATE_BYTES_PER_VALUE = 8 * 60
-#: bytes per pixel of a render: G-buffer planes (float32), the lighting pass's temporaries, the images
-RENDER_BYTES_PER_PIXEL = 4 * 90
-#: what the interpreter, JAX and the compiled code take before any data (measured: ~0.6 GB)
-BASE = 1 << 30
+# Measured peaks (benchmarks/memory.py, on cook_torrance and the sphere) and the margins taken over them:
+#: bytes per fitted value (sample x channel) whatever the starts: data, scan, the summary's Jacobian
+#: (measured ~350 at 7 parameters; 8 per parameter for the Jacobian's columns)
+FIT_BYTES_PER_VALUE = 450
+FIT_BYTES_PER_VALUE_PARAM = 8
+#: bytes per fitted value and start: residuals and Jacobian of each start (measured ~85 at 7 parameters)
+FIT_BYTES_PER_VALUE_START = 16
+FIT_BYTES_PER_VALUE_START_PARAM = 16
+#: bytes per generated (sample, channel): directions, values, noise draws, the model's temporaries (~160)
+GENERATE_BYTES_PER_VALUE = 250
+#: bytes per pixel of a render: G-buffer planes (float32), the lighting pass, the images (measured ~65)
+RENDER_BYTES_PER_PIXEL = 100
+#: what the interpreter, JAX and the compiled code take before any data (measured 0.3-0.45 GB)
+BASE = 600 << 20
 #: share of the available memory a command may plan to use
 SHARE = 0.8
 
@@ -95,8 +99,9 @@ def check(need: int, what: str, option: str | None, max_memory=None) -> int:
 
 def fit_bytes(n_values: int, n_params: int, starts: int, batch: int = 1) -> int:
     """Peak bytes of a fit of ``n_values`` (samples x channels) from ``starts`` starts, ``batch`` sets at once."""
-    per_start = n_values * (FIT_BYTES_PER_VALUE + FIT_BYTES_PER_VALUE_PARAM * n_params)
-    return BASE + per_start * starts * batch
+    data = n_values * (FIT_BYTES_PER_VALUE + FIT_BYTES_PER_VALUE_PARAM * n_params)
+    per_start = n_values * (FIT_BYTES_PER_VALUE_START + FIT_BYTES_PER_VALUE_START_PARAM * n_params)
+    return BASE + batch * (data + per_start * starts)
 
 
 def generate_bytes(n_samples: int, n_channels: int) -> int:

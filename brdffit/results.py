@@ -1,5 +1,8 @@
 """Results and the fit file: the one module that writes and reads them.
 
+(About 400 lines: the result types and the one reader and writer of fit files, on purpose in
+one module: nothing else parses the files.)
+
 A fit returns a frozen :class:`FitResult`; a posterior run a :class:`Posterior`
 owning its :class:`Chain` (as emcee's backend object owns its chain: readers ask
 it, they never parse the storage).  :func:`save_fit` writes a fit file (strict

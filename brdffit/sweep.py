@@ -59,7 +59,10 @@ def random_truth(model: Model | str, rng: np.random.Generator, n_channels: int =
             out[s.name] = np.clip(v, s.lower, s.upper).tolist()
         else:
             lobe = s.name.rsplit(".", 1)[0] if "." in s.name else ""
-            if s.role == "roughness" and base in ("sigma",):
+            if s.role == "metallic":  # most materials are a dielectric or a metal; a few blend the two
+                u = rng.random()
+                v = 0.0 if u < 0.4 else 1.0 if u < 0.8 else rng.uniform(0.0, 1.0)
+            elif s.role == "roughness" and base in ("sigma",):
                 v = rng.uniform(0.05, min(1.2, s.upper * 0.95))
             elif s.role in ("roughness", "exponent"):
                 lo, hi = (0.01, 0.9) if s.role == "roughness" else (5.0, 5000.0)

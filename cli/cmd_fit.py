@@ -39,6 +39,12 @@ def add_parser(sub):
     p.add_argument("--max-memory", metavar="SIZE", help="refuse work that would need more memory (e.g. 4G; default: "
                    "what the machine has free)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    b = p.add_argument_group("folders (FILE is a folder: every sample file in it, fit files written to -o FOLDER)")
+    b.add_argument("--chunk", type=int, default=64, help="sample sets per compiled batch (default 64)")
+    b.add_argument("--no-resume", action="store_true", help="refit inputs whose fit file is already there")
+    b.add_argument("--workers", type=int, help="run the chunks as tasks on a local Dask cluster of N processes")
+    b.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks as tasks on the Dask cluster of this "
+                   "scheduler (tcp://host:8786; every worker sees the folders at the same paths)")
     p.set_defaults(run=run)
 
 
@@ -77,7 +83,9 @@ def print_comparison(results):
 
 
 def print_posterior(post) -> None:
-    """A short table of the posterior."""
+    """A short table of the posterior, with ArviZ's R-hat and bulk / tail ESS per parameter."""
+    m = post.mcmc
+    diag = {k: m.get(k) or [] for k in ("rhat", "ess_bulk", "ess_tail")}
     rows = []
     for name, st in post.summary.items():
         vals = {k: [v] if not isinstance(v, list) else v for k, v in st.items()}
@@ -85,11 +93,16 @@ def print_posterior(post) -> None:
             lab = name if len(vals["mean"]) == 1 else f"{name}[{c}]"
             rows.append((lab, *(float(vals[k][c]) for k in ("mean", "std", "q2.5", "q50", "q97.5"))))
     width = max([len(r[0]) for r in rows] + [9])
+
+    def d(key, i, f):
+        v = diag[key][i] if i < len(diag[key]) else None
+        return format(v, f) if v is not None else "-"
+
     print(f"posterior (MCMC)\n  {'parameter':<{width}} {'mean':>11} {'std':>10} {'2.5%':>11} {'median':>11} "
-          f"{'97.5%':>11}")
-    for r in rows:
-        print(f"  {r[0]:<{width}} {r[1]:>11.5g} {r[2]:>10.3g} {r[3]:>11.5g} {r[4]:>11.5g} {r[5]:>11.5g}")
-    m = post.mcmc
+          f"{'97.5%':>11} {'R-hat':>6} {'ESS bulk':>8} {'ESS tail':>8}")
+    for i, r in enumerate(rows):  # rows follow the chain's labels (the noise scale last)
+        print(f"  {r[0]:<{width}} {r[1]:>11.5g} {r[2]:>10.3g} {r[3]:>11.5g} {r[4]:>11.5g} {r[5]:>11.5g} "
+              f"{d('rhat', i, '6.3f'):>6} {d('ess_bulk', i, '8.0f'):>8} {d('ess_tail', i, '8.0f'):>8}")
     print(f"  walkers {m['walkers']}   steps {m['steps']}   burn-in {m['burn_in']}   thin {m['thin']}   "
           f"acceptance {m['acceptance_fraction']:.2f}")
     print(f"  {m['message']}")
@@ -130,7 +143,7 @@ def run(args):
 
     models = _models(args.model)
     if os.path.isdir(args.file):
-        return _batch(args, models[0])
+        return _batch(args, models)
     output_file(args.output, (".json",), "-o", required=False)  # before any work
     if args.mcmc:
         from brdffit import mcmc
@@ -160,26 +173,46 @@ def run(args):
     return 0
 
 
-def _batch(args, model):
-    from brdffit import fitting, io, results
-    from brdffit.atomic import atomic_write
+def _batch(args, models):
+    """A folder: every file fitted with every model, streamed in compiled chunks, resumable."""
+    from brdffit import folder, mcmc
+
+    from .common import output_folder
+
+    output_folder(args.output, "-o")
+    post = None
+    if args.mcmc:
+        post = dict(walkers=args.walkers, steps=args.steps, seed=args.seed, noise_scale=args.noise_scale,
+                    likelihood=args.likelihood, priors=mcmc.parse_priors(args.prior), max_memory=args.max_memory)
+    options = folder.Options(tuple(models), read_options(args), _options(args), post)
+    executor = _executor(args)
+    try:
+        report = folder.fit_folder(args.file, args.output, options, chunk=args.chunk, progress=not args.quiet,
+                                   resume=not args.no_resume, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
+            if getattr(executor, "cluster", None) is not None:
+                executor.cluster.close()
+    for r in report.rows:
+        if r["status"] == "error":
+            print(f"{r['file']}: error: {r['error']}")
+    print(f"{report.fitted} files fitted in {report.seconds:.1f} s ({report.rate:.3g} sets/s), {report.skipped} "
+          f"already fitted, {report.failed} failed; wrote the fit files and summary.csv to {args.output}")
+    return 0
+
+
+def _executor(args):
+    """Where the folder's tasks run: this process (default), a local Dask cluster, or a Dask scheduler."""
+    from brdffit import distributed
     from brdffit.errors import BrdfError
 
-    files = sorted(f for f in os.listdir(args.file) if os.path.splitext(f)[1].lower() in io.FORMATS)
-    if not files:
-        raise BrdfError(f"{args.file}: no sample files (.csv, .binary, .astm, .txt) in this folder")
-    if not args.output:
-        raise BrdfError("a batch fit needs --output FOLDER")
-    sets = [io.load_samples(os.path.join(args.file, f), radians=args.radians or None) for f in files]
-    fits = fitting.fit_batch(sets, model, loss=args.loss, max_steps=args.max_steps, progress=not args.quiet)
-    os.makedirs(args.output, exist_ok=True)
-    rows = ["file,model,rmse,loss,converged," + ",".join(fits[0].labels)]
-    for f, r in zip(files, fits):
-        results.save_fit(os.path.join(args.output, os.path.splitext(f)[0] + ".fit.json"), r,
-                         source=os.path.join(args.file, f))
-        rows.append(f"{f},{r.model},{r.rmse:.6g},{r.loss:.6g},{r.converged}," + ",".join(f"{v:.6g}" for v in r.x))
-        print(f"{f:<32} rmse {r.rmse:.5g}  {'converged' if r.converged else 'NOT converged'}")
-    with atomic_write(os.path.join(args.output, "summary.csv")) as fh:
-        fh.write("\n".join(rows) + "\n")
-    print(f"wrote {len(files)} fits and summary.csv to {args.output}")
-    return 0
+    if args.workers is not None and args.scheduler:
+        raise BrdfError("--workers starts a local cluster and --scheduler names one: give one of them")
+    if args.scheduler:
+        return distributed.connect(args.scheduler)
+    if args.workers is not None:
+        if args.workers < 1:
+            raise BrdfError(f"--workers must be at least 1, not {args.workers}")
+        return distributed.local_cluster(args.workers)
+    return None

@@ -22,6 +22,7 @@ COMMANDS = {
     "render": ".cmd_render",
     "bench": ".cmd_bench",
     "stress": ".cmd_stress",
+    "export": ".cmd_export",
 }
 
 
@@ -61,9 +62,12 @@ def message(e: Exception) -> str:
     return " ".join(str(e).split())
 
 
-def _terminate(signum, frame):
+class Terminated(SystemExit):
     """SIGTERM as an exception: every atomic write in flight removes its temporary file on the way out."""
-    raise SystemExit(128 + signum)
+
+
+def _terminate(signum, frame):
+    raise Terminated(128 + signum)
 
 
 def main(argv=None) -> int:
@@ -95,6 +99,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("brdffit: interrupted", file=sys.stderr)
         return 130
+    except Terminated as e:
+        print("brdffit: terminated", file=sys.stderr)
+        return int(e.code)
     except Exception as e:  # noqa: BLE001 - the one place library errors become messages
         from brdffit.errors import BrdfError
 

@@ -65,7 +65,45 @@ def ref_ward(p, wi, wo):
     return p["kd"] / PI + p["ks"] * e / (4 * PI * ax * ay * np.sqrt(wi[..., 2] * wo[..., 2]))
 
 
+def ref_gltf(p, wi, wo):
+    """glTF 2.0 specification, Appendix B.3.2-B.3.5, as printed (L = wi, V = wo)."""
+    h = half(wi, wo)
+    nh, nl, nv, vh = h[..., 2], wi[..., 2], wo[..., 2], np.abs(np.sum(h * wo, -1))
+    a = p["roughness"] ** 2
+    D = a**2 * (nh > 0) / (PI * (nh**2 * (a**2 - 1) + 1) ** 2)
+    G = 2 * nl * nv / (nv * np.sqrt(a**2 + (1 - a**2) * nl**2) + nl * np.sqrt(a**2 + (1 - a**2) * nv**2))
+    specular_brdf = D * G / (4 * nv * nl)
+    c, fresnel_w = p["base_color"], (1 - vh) ** 5
+    dielectric_fresnel = 0.04 + (1 - 0.04) * fresnel_w
+    dielectric_brdf = (1 - dielectric_fresnel) * c / PI + dielectric_fresnel * specular_brdf  # mix(diffuse, spec, F)
+    metal_brdf = (c + (1 - c) * fresnel_w) * specular_brdf
+    return (1 - p["metallic"]) * dielectric_brdf + p["metallic"] * metal_brdf
+
+
+def ref_mitsuba_roughconductor(p, wi, wo):
+    """Walter et al. 2007 with angles: eq. 33 (GGX D), eq. 34 (G1), separable G; Born and Wolf's conductor F."""
+    h = half(wi, wo)
+    au, av = p["alpha_u"], p["alpha_v"]
+    th, ph = sph(h)
+    D = 1 / (PI * au * av * np.cos(th) ** 4 * (1 + np.tan(th) ** 2 * (np.cos(ph) ** 2 / au**2
+                                                                        + np.sin(ph) ** 2 / av**2)) ** 2)
+
+    def g1(w):
+        t, f = sph(w)
+        a2 = au**2 * np.cos(f) ** 2 + av**2 * np.sin(f) ** 2
+        return 2 / (1 + np.sqrt(1 + a2 * np.tan(t) ** 2))
+
+    n = p["eta"] + 1j * p["k"]
+    c = np.sum(h * wo, -1)
+    ct = np.sqrt(1 - (1 - c**2) / n**2)
+    rs = np.abs((c - n * ct) / (c + n * ct)) ** 2
+    rp = np.abs((n * c - ct) / (n * c + ct)) ** 2
+    return D * g1(wi) * g1(wo) / (4 * wi[..., 2] * wo[..., 2]) * 0.5 * (rs + rp)
+
+
 REFERENCE = {
+    "gltf": ref_gltf,
+    "mitsuba_roughconductor": ref_mitsuba_roughconductor,
     "lambert": lambda p, wi, wo: p["albedo"] / PI * np.ones(wi.shape[:-1]),
     "oren_nayar": ref_oren_nayar,
     "phong": ref_phong,
@@ -127,6 +165,31 @@ SPOTS = [
     # wi = wo at 60 deg: h = wi, t = (sin60/0.5)^2 + cos60^2 = 3.25, S = sqrt(0.25 + 0.25 * 0.75), V = 0.5 / S
     ("ggx", dict(kd=0.0, f0=0.3, alpha_x=0.5, alpha_y=0.5), d(60, 0), d(60, 0),
      1 / (PI * 0.25 * 3.25**2) * 0.5 / math.sqrt(0.4375) * 0.3),
+    # glTF at normal incidence: alpha = 0.25, D = 1/(pi alpha^2), V = 1/4, (1 - |V.H|)^5 = 0
+    ("gltf", dict(base_color=0.8, metallic=0.3, roughness=0.5), N, N,
+     0.7 * (0.04 / (4 * PI * 0.0625) + 0.96 * 0.8 / PI) + 0.3 * 0.8 / (4 * PI * 0.0625)),
+    # glTF, a pure metal at wi = wo = 60 deg: h = wi, the GGX spot of ggx above with f0 -> base_color
+    ("gltf", dict(base_color=0.3, metallic=1.0, roughness=math.sqrt(0.5)), d(60, 0), d(60, 0),
+     1 / (PI * 0.25 * 3.25**2) * 0.5 / math.sqrt(0.4375) * 0.3),
+    # Mitsuba's conductors at normal incidence: G1 = 1, D = 1 / (pi au av), F = ((eta-1)^2 + k^2) / ((eta+1)^2 + k^2)
+    ("mitsuba_roughconductor", dict(eta=0.2, k=3.0, alpha_u=0.3, alpha_v=0.2), N, N,
+     (0.64 + 9) / (1.44 + 9) / (4 * PI * 0.06)),
+    ("mitsuba_roughconductor_beckmann", dict(eta=1.5, k=1.0, alpha_u=0.3, alpha_v=0.2), N, N,
+     (0.25 + 1) / (6.25 + 1) / (4 * PI * 0.06)),
+    # wi = wo at 60 deg, alpha 0.5: h = wi, F = F(1); GGX: G1 = 2c / (c + S), S = sqrt(0.25 + 0.25 * 0.75), so
+    # G1^2 / (4 c^2) = 1 / (0.5 + S)^2; D as for ggx above
+    ("mitsuba_roughconductor", dict(eta=0.2, k=3.0, alpha_u=0.5, alpha_v=0.5), d(60, 0), d(60, 0),
+     1 / (PI * 0.25 * 3.25**2) / (0.5 + math.sqrt(0.4375)) ** 2 * (0.64 + 9) / (1.44 + 9)),
+    # Beckmann: a = cos / (alpha sin) = 2 / sqrt(3) < 1.6: Walter's rational G1; D = exp(-tan^2 / alpha^2) / (pi a^2 c^4)
+    ("mitsuba_roughconductor_beckmann", dict(eta=0.2, k=3.0, alpha_u=0.5, alpha_v=0.5), d(60, 0), d(60, 0),
+     math.exp(-12) / (PI * 0.25 * 0.0625) / (4 * 0.25)
+     * ((3.535 * (2 / 3**0.5) + 2.181 * 4 / 3) / (1 + 2.276 * (2 / 3**0.5) + 2.577 * 4 / 3)) ** 2
+     * (0.64 + 9) / (1.44 + 9)),
+    # Mitsuba's plastics with kd = 0 at normal incidence: F = ((eta-1)/(eta+1))^2, eta = 1.49 / 1.000277
+    ("mitsuba_roughplastic", dict(kd=0.0, alpha=0.2), N, N,
+     ((1.49 / 1.000277 - 1) / (1.49 / 1.000277 + 1)) ** 2 / (4 * PI * 0.04)),
+    ("mitsuba_roughplastic_beckmann", dict(kd=0.0, alpha=0.2), N, N,
+     ((1.49 / 1.000277 - 1) / (1.49 / 1.000277 + 1)) ** 2 / (4 * PI * 0.04)),
 ]
 
 

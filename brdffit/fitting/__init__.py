@@ -10,7 +10,8 @@ Modules, each one idea, depending only downward::
     uncertainty  covariance, bounds, identifiability (compiled), and their words
     solvers      the compiled functions, kept per spec and shape (and on disk)
     backends     optimistix, jaxopt, nlopt, scipy as thin adapters
-    api          fit, compare, fit_batch: one code path
+    api          fit and compare
+    batch        fit_batch: the same search, phase by phase for a chunk of sets, vmapped
 
 The default solver (``auto``) is variable projection when the model has
 affine colour parameters and the loss keeps them affine (``wls``,
@@ -20,7 +21,8 @@ return a :class:`~brdffit.results.FitResult`.
 """
 
 from ..results import FitResult
-from .api import OPTIMIZERS, compare, fit, fit_batch, method_for, result_of
+from .api import OPTIMIZERS, compare, fit, method_for, result_of
+from .batch import fit_batch
 from .problem import LOSSES, Spec, check_enough_samples, default_loss_scale, predict, prepare_data, residuals
 from .solution import RESULTS, Solution
 from .starts import initial_guess

@@ -12,11 +12,9 @@ import math
 import time
 from typing import Mapping, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ..errors import BrdfError, OptionError
+from ..errors import OptionError
 from ..models import Model, get_model
 from ..params import broadcast_channels
 from ..results import FitResult
@@ -24,9 +22,10 @@ from ..samples import SampleSet
 from . import backends
 from .problem import LINEAR_LOSSES, Spec, bucket, check_enough_samples, check_loss, prepare_data
 from .search import FIRST, Outcome, search
+from .search import prepare as prepare_search
 from .solution import RESULTS, Solution
 from .solvers import METHODS, scan_fn, solve_fn, summary_fn
-from .starts import design, from_unit, initial_guess, space_filling_starts
+from .starts import design, from_unit, initial_guess
 from .uncertainty import identifiability_warnings, stderr_and_corr
 from .varpro import can_project, split
 
@@ -169,10 +168,13 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
     method = method_for(spec, optimizer)
     t0 = time.perf_counter()
-    d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
-    d = {k: jnp.asarray(v) for k, v in d_host.items()}
+    d = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)  # host arrays, fed as they are
+    d_host = d
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
+    has_sigma = np.asarray(samples.sigma is not None)
+    summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
     if x0 is None and search_mode == "auto" and method in METHODS:
+        prepare_search(spec, d, 0 if extra is None else len(extra), method, max_steps)
         out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
     else:
         if x0 is None and search_mode == "auto":  # a backend: from the search's best candidate
@@ -181,7 +183,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
             first = _start(spec, samples, d_host, x0, seed)
         x_starts = first[None] if extra is None else np.concatenate([first[None], extra])
         out = _solve_starts(spec, method, x_starts, d, max_steps)
-    summ = summary_fn(spec)(jnp.asarray(out.x), d, jnp.asarray(samples.sigma is not None))
+    summ = summary_fn(spec)(np.asarray(out.x, float), d, has_sigma)
     seconds = time.perf_counter() - t0
     return result_of(spec, samples, out.x, summ, out.steps, out.result, method, seconds, starts,
                      out.costs if len(out.costs) > 1 else (), outcome=out)
@@ -189,7 +191,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
 
 def _solve_starts(spec: Spec, method: str, x_starts: np.ndarray, d: dict, max_steps: int) -> Outcome:
     if method in METHODS:
-        sol = solve_fn(spec, method, max_steps)(jnp.asarray(x_starts), d)
+        sol = solve_fn(spec, method, max_steps)(x_starts, d)
         best, costs = _best(sol)
         x, steps, result = np.asarray(sol.x)[best], int(np.asarray(sol.steps).sum()), int(np.asarray(sol.result)[best])
     else:
@@ -203,69 +205,3 @@ def _solve_starts(spec: Spec, method: str, x_starts: np.ndarray, d: dict, max_st
 def compare(samples: SampleSet, models: Sequence[str], **kw) -> list[FitResult]:
     """Fit several models; sorted by BIC (best first)."""
     return sorted((fit(samples, m, **kw) for m in models), key=lambda r: r.bic)
-
-
-def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", max_steps: int = 200,
-              chunk: int = 64, progress: bool = True, shard: bool = True, starts: int = 1, seed: int = 0,
-              loss_scale: float | None = None, use_weights: bool = True) -> list[FitResult]:
-    """Fit many sample sets with one compiled, vmapped solve; the same fit as :func:`fit`, set by set.
-
-    All sets must have the same channel count.  Sets are padded to a common
-    size, processed ``chunk`` at a time (each chunk the same shape: one
-    compile), and, with several devices, sharded along the batch axis with
-    ``jax.sharding`` (XLA partitions the vmapped solve; no scheduler of ours).
-    """
-    model = get_model(model)
-    if not sets:
-        return []
-    _check_options("auto", loss, starts, max_steps)
-    whole("chunk", chunk)
-    cs = {s.n_channels for s in sets}
-    if len(cs) != 1:
-        raise BrdfError(f"batch fit: all sample sets need the same number of channels (found {sorted(cs)})")
-    for s in sets:
-        check_enough_samples(s, model)
-    spec = Spec(model, cs.pop(), loss)
-    method = method_for(spec, "auto")
-    n_pad = bucket(max(s.n for s in sets))
-    devices = jax.devices()
-    n_dev = len(devices) if shard else 1
-    chunk = max(n_dev, (min(chunk, len(sets)) + n_dev - 1) // n_dev * n_dev)
-    solve = solve_fn(spec, method, max_steps, batched=True)
-    summarize = jax.jit(jax.vmap(summary_fn(spec).fn, in_axes=(0, 0, 0)))
-    sharding = None
-    if n_dev > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-    from tqdm.auto import tqdm
-
-    results = []
-    bar = tqdm(total=len(sets), desc=f"fitting {model.name}", unit="set", disable=not progress)
-    for begin in range(0, len(sets), chunk):
-        t0 = time.perf_counter()
-        group = list(sets[begin:begin + chunk])
-        real = len(group)
-        group += [group[0]] * (chunk - real)
-        datas = [prepare_data(s, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale) for s in group]
-        stacked = {k: np.stack([dd[k] for dd in datas]) for k in datas[0]}
-        x0 = np.stack([space_filling_starts(spec, _start(spec, s, dd, None, seed), starts, seed)
-                       for s, dd in zip(group, datas)])
-        args = [jnp.asarray(x0), {k: jnp.asarray(v) for k, v in stacked.items()}]
-        if sharding is not None:
-            args = jax.device_put(args, sharding)
-        sol = solve(*args)
-        costs = np.where(np.isfinite(np.asarray(sol.cost)), np.asarray(sol.cost), np.inf)
-        best = np.argmin(costs, axis=1)
-        pick = np.arange(chunk)
-        xs = np.asarray(sol.x)[pick, best]
-        summ = summarize(jnp.asarray(xs), args[1], jnp.asarray([s.sigma is not None for s in group]))
-        summ = {k: np.asarray(v) for k, v in summ.items()}
-        per = (time.perf_counter() - t0) / real
-        for j in range(real):
-            results.append(result_of(spec, group[j], xs[j], {k: v[j] for k, v in summ.items()},
-                                     int(np.asarray(sol.steps)[j, best[j]]), int(np.asarray(sol.result)[j, best[j]]),
-                                     method, per, starts, costs[j] if starts > 1 else (), batch=True))
-        bar.update(real)
-    bar.close()
-    return results

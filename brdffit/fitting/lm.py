@@ -3,7 +3,8 @@
 Why our own: a warm optimistix Levenberg-Marquardt fit of cook_torrance to
 10,000 samples x 3 channels measured 45-57 ms here, far above the ~1 ms of
 arithmetic it needs; the gap is per-step overhead.  This solver is one
-``lax.while_loop`` over a few dense P x P normal-equation solves, with the
+``lax.while_loop`` over a few dense P x P normal-equation solves (unrolled
+Cholesky, :mod:`.linalg`), with the
 Jacobian from one batched forward-mode pass (``jax.jacfwd``), so a fit is a
 single dispatch.  optimistix stays available as a backend (:mod:`.backends`).
 
@@ -22,6 +23,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .linalg import spd_solve
 from .solution import RESULTS, Solution
 
 #: damping beyond which no step can lower the cost at this precision
@@ -37,15 +39,21 @@ class LMState(NamedTuple):
     x: jnp.ndarray  #: current parameters (P,)
     r: jnp.ndarray  #: residuals at x (M,)
     jac: jnp.ndarray  #: Jacobian at x (M, P)
+    aux: object  #: what the residual function returns beside the residuals, at x
     lam: jnp.ndarray  #: damping, relative to diag(J'J) (Marquardt 1963)
     nu: jnp.ndarray  #: growth factor of the damping after a rejected step
     result: jnp.ndarray  #: a RESULTS code; RUNNING until a test ends the loop
-    step: jnp.ndarray  #: steps taken
+    step: jnp.ndarray  #: steps taken; 0 until the start itself has been evaluated
 
 
-def _residual_and_jacobian(fun, x, args):
-    jac, r = jax.jacfwd(lambda z: (fun(z, *args),) * 2, has_aux=True)(x)
-    return r, jac
+def _evaluate(fun, x, args):
+    """Residuals, Jacobian (one batched forward-mode pass) and aux at x; ``fun`` returns (r, aux)."""
+    def both(z):
+        r, aux = fun(z, *args)
+        return r, (r, aux)
+
+    jac, (r, aux) = jax.jacfwd(both, has_aux=True)(x)
+    return r, jac, aux
 
 
 def _free_system(s: LMState, lower, upper):
@@ -57,52 +65,60 @@ def _free_system(s: LMState, lower, upper):
 
 
 def _solve(a, g, free, lam):
+    """The damped step: (A + lam diag A) s = -g over the free variables (an SPD system: no LAPACK)."""
     p = a.shape[0]
     both = free[:, None] & free[None, :]
     diag = jnp.maximum(jnp.diagonal(a), 1e-30)
     m = jnp.where(both, a + lam * jnp.diag(diag), jnp.eye(p, dtype=a.dtype))
-    step = jnp.linalg.solve(m, jnp.where(free, -g, 0.0))
+    scale = jnp.sqrt(jnp.diagonal(m))  # equilibrate: a unit diagonal keeps the pivots well scaled
+    step = spd_solve(m / jnp.outer(scale, scale), jnp.where(free, -g, 0.0) / scale) / scale
     return jnp.where(jnp.isfinite(step), step, 0.0)
 
 
 def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int = 100,
-                        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-12) -> Solution:
+                        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-12, has_aux: bool = False):
     """Minimise 0.5 ||fun(x, *args)||^2 subject to lower <= x <= upper.
 
-    ``fun`` maps a (P,) vector to an (M,) residual vector.  Everything is
-    traceable: call it inside ``jax.jit`` and ``jax.vmap``.  Returns a
-    :class:`~.solution.Solution` whose ``result`` is a :class:`RESULTS` code:
-    FTOL, XTOL or GTOL when a test passed; PRECISION when no step lowers the
-    cost any more and the residual is orthogonal to every free Jacobian column
-    within 1e-5 (a stationary point at machine precision); STALLED when no step
-    lowers the cost although it is not; MAX_STEPS; NONFINITE when the start's
-    cost is not finite.
+    ``fun`` maps a (P,) vector to an (M,) residual vector (with ``has_aux``, to
+    ``(residuals, aux)``; the aux of the solution is returned beside it).
+    Everything is traceable: call it inside ``jax.jit`` and ``jax.vmap``.  The
+    residual function appears once in the compiled loop: the start is evaluated
+    by the loop's first pass, not by a copy before it.  Returns a
+    :class:`~.solution.Solution` (and the aux) whose ``result`` is a
+    :class:`RESULTS` code: FTOL, XTOL or GTOL when a test passed; PRECISION when
+    no step lowers the cost any more and the residual is orthogonal to every
+    free Jacobian column within 1e-5 (a stationary point at machine precision);
+    STALLED when no step lowers the cost although it is not; MAX_STEPS;
+    NONFINITE when the start's cost is not finite.
     """
+    f = fun if has_aux else (lambda x, *a: (fun(x, *a), ()))
     x0 = jnp.clip(x0, lower, upper)
-    r0, j0 = _residual_and_jacobian(fun, x0, args)
-    finite0 = jnp.isfinite(r0 @ r0) & jnp.all(jnp.isfinite(j0))
+    shapes = jax.eval_shape(lambda z: f(z, *args), x0)
+    m = shapes[0].shape[0]
 
     def body(s: LMState) -> LMState:
-        cost = 0.5 * s.r @ s.r
+        first = s.step == 0
+        cost = jnp.where(first, jnp.inf, 0.5 * s.r @ s.r)
         g, a, free = _free_system(s, lower, upper)
-        step = _solve(a, g, free, s.lam)
+        step = jnp.where(first, 0.0, _solve(a, g, free, s.lam))
         x_new = jnp.clip(s.x + step, lower, upper)
         step = x_new - s.x
-        r_new, jac_new = _residual_and_jacobian(fun, x_new, args)
+        r_new, jac_new, aux_new = _evaluate(f, x_new, args)
         cost_new = 0.5 * r_new @ r_new
-        cost_new = jnp.where(jnp.isfinite(cost_new), cost_new, jnp.inf)
+        cost_new = jnp.where(jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(jac_new)), cost_new, jnp.inf)
         predicted = -(g @ step) - 0.5 * step @ (a @ step)
         rho = (cost - cost_new) / jnp.maximum(predicted, 1e-300)
-        accept = cost_new < cost
+        accept = first | (cost_new < cost)
         # Nielsen's damping update
-        lam = jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), s.lam * s.nu)
+        lam = jnp.where(first, s.lam, jnp.where(accept, s.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3),
+                                                 s.lam * s.nu))
         nu = jnp.where(accept, 2.0, s.nu * 2.0)
-        x = jnp.where(accept, x_new, s.x)
-        r = jnp.where(accept, r_new, s.r)
-        jac = jnp.where(accept, jac_new, s.jac)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        x, r, jac = pick(x_new, s.x), pick(r_new, s.r), pick(jac_new, s.jac)
+        aux = jax.tree_util.tree_map(pick, aux_new, s.aux)
         g_free = jnp.where(free, jnp.abs(jac.T @ r), 0.0)
-        small_f = accept & (cost - cost_new <= ftol * cost)
-        small_x = accept & (jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol))
+        small_f = ~first & accept & (cost - cost_new <= ftol * cost)
+        small_x = ~first & accept & (jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol))
         small_g = jnp.max(g_free, initial=0.0) <= gtol * jnp.maximum(1.0, 0.5 * r @ r)
         stalled = lam > LAMBDA_MAX
         # a stall at a stationary point is convergence: the residual is orthogonal to the free columns
@@ -113,12 +129,16 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
         n = s.step + 1
         result = jnp.select(
-            [small_g, small_f, small_x, stalled & stationary, stalled, n >= max_steps],
-            [RESULTS.GTOL, RESULTS.FTOL, RESULTS.XTOL, RESULTS.PRECISION, RESULTS.STALLED, RESULTS.MAX_STEPS],
-            RESULTS.RUNNING)
-        return LMState(x, r, jac, lam, nu, result, n)
+            [first & ~jnp.isfinite(cost_new), small_g, small_f, small_x, stalled & stationary, stalled,
+             n >= max_steps + 1],
+            [RESULTS.NONFINITE, RESULTS.GTOL, RESULTS.FTOL, RESULTS.XTOL, RESULTS.PRECISION, RESULTS.STALLED,
+             RESULTS.MAX_STEPS], RESULTS.RUNNING)
+        return LMState(x, r, jac, aux, lam, nu, result, n)
 
-    init = LMState(x0, r0, j0, jnp.asarray(1e-3, x0.dtype), jnp.asarray(2.0, x0.dtype),
-                   jnp.where(finite0, RESULTS.RUNNING, RESULTS.NONFINITE), jnp.asarray(0))
+    zeros = lambda sd: jnp.zeros(sd.shape, sd.dtype)  # noqa: E731
+    init = LMState(x0, jnp.zeros(m, x0.dtype), jnp.zeros((m, x0.shape[0]), x0.dtype),
+                   jax.tree_util.tree_map(zeros, shapes[1]), jnp.asarray(1e-3, x0.dtype),
+                   jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0))
     end = jax.lax.while_loop(lambda s: s.result == RESULTS.RUNNING, body, init)
-    return Solution(end.x, 0.5 * end.r @ end.r, end.step, end.result)
+    sol = Solution(end.x, 0.5 * end.r @ end.r, jnp.maximum(end.step - 1, 0), end.result)
+    return (sol, end.aux) if has_aux else sol

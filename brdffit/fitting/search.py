@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
 from ..samples import SampleSet
@@ -126,49 +125,126 @@ def _distinct(order: np.ndarray, unit: np.ndarray, k: int) -> list[int]:
 
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (K, C), non-finite as inf."""
-    c = np.asarray(scan_fn(spec)(jnp.asarray(cands), {k: jnp.asarray(v) for k, v in rows.items()}))
+    c = np.asarray(scan_fn(spec)(cands, rows))
     return np.where(np.isfinite(c), c, np.inf)
 
 
-def grid_candidates(spec: Spec, samples: SampleSet, d_host: dict, seed: int):
-    """Candidates over the shape parameters, best first, their unit coordinates, and which are local minima."""
+def _grid_size(spec: Spec) -> int:
     layout = spec.layout
+    n = len(split(spec).theta_idx) if can_project(spec) else int(np.sum(~layout.per_channel))
+    return 1 if n == 0 else (GRID[n] ** n if n in GRID else HALTON)
+
+
+def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = None, max_steps: int = 200) -> None:
+    """Start compiling (or loading) every executable the search of ``spec`` will call, in the background.
+
+    A first fit then compiles its three to five functions two at a time instead of one after another.
+    """
+    p = spec.layout.size
     rows = scan_rows(d_host)
+    if spec.model.surrogate is not None:
+        sur = Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
+        prepare(sur, d_host, max_steps=max_steps)
+        n_cand = len(spec.model.surrogate.starts(sur.layout.unflatten(sur.layout.default)))
+    elif spec.loss not in LINEAR_LOSSES and can_project(Spec(spec.model, spec.n_channels, "wls")):
+        prepare(Spec(spec.model, spec.n_channels, "wls"), d_host, max_steps=max_steps)
+        n_cand = 0
+    else:
+        n_cand = _grid_size(spec)
+    if n_cand:
+        scan_fn(spec).prepare(np.zeros((n_cand, p)), rows)
+    # one start is the common case (the scan shows one basin): a second start compiles when first needed
+    solve_fn(spec, _method(spec, method), max_steps, continuation=False).prepare(np.zeros((1 + n_extra, p)),
+                                                                                d_host)
+
+
+def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid's candidates (before the scan) and their unit coordinates over the shape parameters."""
+    layout = spec.layout
     x = diffuse_floor(spec, rows, layout.default.copy())
     sp = split(spec)
     idx = np.array([i for i in sp.theta_idx] if can_project(spec) else
                    [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
     if idx.size == 0:
-        return x[None], np.zeros((1, 0)), np.ones(1, bool)
+        return x[None], np.zeros((1, 0)), idx
     u = _grid(len(idx), seed)
     unit = np.tile(to_unit(layout, x), (len(u), 1))
     unit[:, idx] = u
     cands = np.repeat(x[None], len(u), axis=0)
     cands[:, idx] = from_unit(layout, unit)[:, idx]
-    total = _costs(spec, cands, rows).sum(axis=1)
-    minima = _local_minima(total, len(idx)) if len(idx) in GRID else np.ones(len(u), bool)
+    return cands, unit[:, idx], idx
+
+
+def _refine(spec: Spec, cands: np.ndarray, unit: np.ndarray, total: np.ndarray, idx: np.ndarray,
+            points: np.ndarray) -> np.ndarray:
+    """Move the grid ``points`` to the vertex of the parabola through each one and its two neighbours, axis by
+    axis (at most half a cell): a start that close to the minimum saves the solver a step or two."""
+    dims = unit.shape[1]
+    n = GRID[dims]
+    grid = total.reshape((n,) * dims)
+    out = cands.copy()
+    layout = spec.layout
+    for i in points:
+        at = np.unravel_index(i, grid.shape)
+        u = to_unit(layout, cands[i])
+        for ax in range(dims):
+            if not 0 < at[ax] < n - 1:
+                continue
+            lo, hi = list(at), list(at)
+            lo[ax] -= 1
+            hi[ax] += 1
+            fm, f0, fp = grid[tuple(lo)], grid[at], grid[tuple(hi)]
+            curv = fm - 2.0 * f0 + fp
+            if np.isfinite(curv) and curv > 0:
+                u[idx[ax]] += float(np.clip(0.5 * (fm - fp) / curv, -0.5, 0.5)) / n
+        out[i, idx] = from_unit(layout, u)[idx]
+    return out
+
+
+def rank_grid(cands: np.ndarray, unit: np.ndarray, total: np.ndarray, spec: Spec | None = None,
+              idx: np.ndarray | None = None):
+    """Grid candidates best first by their scan cost, with the mask of competitive local minima (refined to
+    their parabola's vertex when ``spec`` and the shape indices ``idx`` are given)."""
+    dims = unit.shape[1]
+    minima = _local_minima(total, dims) if dims in GRID else np.ones(len(total), bool)
     order = np.argsort(total, kind="stable")
     minima &= total <= COMPETE * total[order[0]]
-    return cands[order], unit[order][:, idx], minima[order]
+    if spec is not None and dims in GRID:
+        cands = _refine(spec, cands, unit, total, idx, np.flatnonzero(minima | (np.arange(len(total)) == order[0])))
+    return cands[order], unit[order], minima[order]
 
 
-def surrogate_candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int,
-                         max_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Starts mapped from the surrogate's optimum: the per-channel best first, then the rest by cost."""
+def grid_candidates(spec: Spec, samples: SampleSet, d_host: dict, seed: int):
+    """Candidates over the shape parameters, best first, their unit coordinates, and which are local minima."""
+    rows = scan_rows(d_host)
+    cands, unit, idx = grid_base(spec, rows, seed)
+    if idx.size == 0:
+        return cands, unit, np.ones(1, bool)
+    return rank_grid(cands, unit, _costs(spec, cands, rows).sum(axis=1), spec, idx)
+
+
+def surrogate_spec(spec: Spec) -> Spec:
+    return Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
+
+
+def surrogate_starts(spec: Spec, x_surrogate: np.ndarray) -> np.ndarray:
+    """Starts of ``spec``'s model mapped from its surrogate's optimum (G, P)."""
     model, layout, c = spec.model, spec.layout, spec.n_channels
-    sur = Spec(model.surrogate.model, c, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
-    best = search(sur, samples, d_host, d, seed, max_steps)
-    p = sur.layout.unflatten(best.x)
+    p = surrogate_spec(spec).layout.unflatten(x_surrogate)
     cands = []
     for q in model.surrogate.starts(p):
         full = {s.name: np.broadcast_to(np.asarray(q[s.name], float), (c,)) if s.per_channel
                 else np.asarray(q[s.name], float) for s in model.params}
         cands.append(np.clip(layout.flatten(full), layout.lower, layout.upper))
-    cands = np.array(cands)
-    per = _costs(spec, cands, scan_rows(d_host))  # (G, C): the channels are independent given the lobe
+    return np.array(cands)
+
+
+def rank_surrogate(spec: Spec, cands: np.ndarray, per: np.ndarray):
+    """The per-channel best start first (the channels are independent given the lobe), then all by cost."""
+    layout = spec.layout
     mixed = cands[0].copy()
     offset = 0
-    for s, n in zip(model.params, layout.sizes):
+    for s, n in zip(spec.model.params, layout.sizes):
         if s.per_channel:
             for ch in range(n):
                 mixed[offset + ch] = cands[int(np.argmin(per[:, ch])), offset + ch]
@@ -178,21 +254,39 @@ def surrogate_candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, 
     return cands, to_unit(layout, cands), np.ones(len(cands), bool)
 
 
+def surrogate_candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int, max_steps: int):
+    """Starts mapped from the surrogate's optimum: the per-channel best first, then the rest by cost."""
+    best = search(surrogate_spec(spec), samples, d_host, d, seed, max_steps)
+    cands = surrogate_starts(spec, best.x)
+    return rank_surrogate(spec, cands, _costs(spec, cands, scan_rows(d_host)))
+
+
+def wls_spec(spec: Spec) -> Spec | None:
+    """The ``wls`` problem a loss that is not affine searches with, where variable projection applies to it."""
+    if spec.loss in LINEAR_LOSSES:
+        return None
+    w = Spec(spec.model, spec.n_channels, "wls")
+    return w if can_project(w) else None
+
+
 def candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int, max_steps: int):
     """Candidate starts, best first, with unit coordinates for telling basins apart and a mask of the
     candidates that are local minima of the scan (the only ones worth a start of their own)."""
     if spec.model.surrogate is not None:
         return surrogate_candidates(spec, samples, d_host, d, seed, max_steps)
-    if spec.loss not in LINEAR_LOSSES and can_project(Spec(spec.model, spec.n_channels, "wls")):
-        best = search(Spec(spec.model, spec.n_channels, "wls"), samples, d_host, d, seed, max_steps)
+    if wls_spec(spec) is not None:
+        best = search(wls_spec(spec), samples, d_host, d, seed, max_steps)
         return best.x[None], to_unit(spec.layout, best.x)[None], np.ones(1, bool)
     return grid_candidates(spec, samples, d_host, seed)
 
 
+def _method(spec: Spec, method: str | None) -> str:
+    return method or ("varpro" if can_project(spec) and not split(spec).channel_theta else "lm")
+
+
 def _solve(spec: Spec, starts: np.ndarray, d: dict, max_steps: int, method: str | None = None):
-    method = method or ("varpro" if can_project(spec) and not split(spec).channel_theta else "lm")
     # the search's starts are good: LM's continuation path (which makes up for a poor start) is not needed
-    sol = solve_fn(spec, method, max_steps, continuation=False)(jnp.asarray(starts), d)
+    sol = solve_fn(spec, _method(spec, method), max_steps, continuation=False)(starts, d)
     cost = np.asarray(sol.cost, float)
     return np.asarray(sol.x), np.where(np.isfinite(cost), cost, np.inf), np.asarray(sol.steps), np.asarray(sol.result)
 
@@ -209,31 +303,32 @@ def _unexplained(spec: Spec, samples: SampleSet, cost: float) -> bool:
     return chi2 > dof + CHI2_SIGMAS * math.sqrt(2.0 * dof)
 
 
-def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0, max_steps: int = 200,
-           extra: np.ndarray | None = None, method: str | None = None) -> Outcome:
-    """The default fit's solve: candidates, the first starts, more where those are not conclusive.
-
-    ``extra`` (S, P) are further starts to solve with the first ones (a user's
-    multi-start); ``method`` is the solver (``varpro`` where it applies, else ``lm``).
-    """
-    cands, unit, minima = candidates(spec, samples, d_host, d, seed, max_steps)
+def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=None) -> tuple[np.ndarray, list]:
+    """The starts solved first: the best candidate, and a second competitive local minimum of the scan where
+    there is one (one start where the scan shows a single basin: measured 1.5x faster, the common case of a
+    1-D shape), then the user's extra starts.  Returns (starts, indices of the candidates used)."""
     order = np.arange(len(cands))
     first = _distinct(np.concatenate([[0], order[1:][minima[1:]]]), unit, FIRST)
     starts = cands[first]
     if extra is not None and len(extra):
         starts = np.concatenate([starts, extra])
-    xs, costs, steps, results = _solve(spec, starts, d, max_steps, method)
+    return starts, first
+
+
+def conclude(spec: Spec, samples: SampleSet, d: dict, cands, unit, first, xs, costs, steps, results, seed: int,
+             max_steps: int, method: str | None) -> Outcome:
+    """From the first starts' solutions to the outcome: more starts where those are not conclusive."""
     best = int(np.argmin(costs))
     escalated = False
     suspect = _unexplained(spec, samples, costs[best])
     disagree = len(costs) > 1 and costs[best] < costs[0] * (1.0 - SAME) - 1e-300
     if suspect or disagree or not np.isfinite(costs[best]):
-        more = [i for i in _distinct(order, unit, FIRST + MORE) if i not in first]
+        more = [i for i in _distinct(np.arange(len(cands)), unit, FIRST + MORE) if i not in first]
         fill = MORE - len(more)
         pool = cands[more]
         if fill > 0:  # too few distinct candidates: space-filling starts over the whole box
             pool = np.concatenate([pool, from_unit(spec.layout, design(fill, spec.layout.size, seed + 7))])
-        for k in range(0, MORE, FIRST):  # in calls of FIRST starts: the compiled solve of the first ones
+        for k in range(0, MORE, FIRST):  # in calls of FIRST starts: one compiled solve for all of them
             x2, c2, s2, r2 = _solve(spec, pool[k:k + FIRST], d, max_steps, method)
             xs, costs = np.concatenate([xs, x2]), np.concatenate([costs, c2])
             steps, results = np.concatenate([steps, s2]), np.concatenate([results, r2])
@@ -243,3 +338,16 @@ def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0,
     return Outcome(xs[best], float(costs[best]), int(steps.sum()),
                    int(results[best]) if np.isfinite(costs[best]) else int(RESULTS.NONFINITE),
                    tuple(float(c) for c in costs), found, escalated)
+
+
+def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0, max_steps: int = 200,
+           extra: np.ndarray | None = None, method: str | None = None) -> Outcome:
+    """The default fit's solve: candidates, the first starts, more where those are not conclusive.
+
+    ``extra`` (S, P) are further starts to solve with the first ones (a user's
+    multi-start); ``method`` is the solver (``varpro`` where it applies, else ``lm``).
+    """
+    cands, unit, minima = candidates(spec, samples, d_host, d, seed, max_steps)
+    starts, first = first_starts(cands, unit, minima, extra)
+    xs, costs, steps, results = _solve(spec, starts, d, max_steps, method)
+    return conclude(spec, samples, d, cands, unit, first, xs, costs, steps, results, seed, max_steps, method)

@@ -13,7 +13,6 @@ import enum
 from typing import NamedTuple
 
 import jax.numpy as jnp
-from jax import export
 
 
 class RESULTS(enum.IntEnum):
@@ -63,7 +62,3 @@ class Solution(NamedTuple):
     cost: jnp.ndarray
     steps: jnp.ndarray
     result: jnp.ndarray
-
-
-# exported solvers (brdffit.aot) return a Solution: its tree must be serializable
-export.register_namedtuple_serialization(Solution, serialized_name="brdffit.fitting.Solution")

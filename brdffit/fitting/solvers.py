@@ -45,10 +45,10 @@ def _varpro_solve(spec: Spec, max_steps: int):
             r = residuals_from_prediction(spec, f, d).ravel()
             return Solution(varpro.assemble(spec, jnp.zeros(0), cols), 0.5 * r @ r, jnp.asarray(1),
                             jnp.asarray(RESULTS.SUCCESSFUL))
-        sol = levenberg_marquardt(lambda t, d: varpro.residuals(spec, t, d), x0[idx], lo, hi, (d,),
-                                  max_steps=max_steps)
-        cols, _ = varpro.project(spec, sol.x, d)
-        return sol._replace(x=varpro.assemble(spec, sol.x, cols))
+        # the colours come out of the loop beside the shape parameters (the loop's aux): no projection after it
+        sol, cols = levenberg_marquardt(lambda t, d: varpro.residuals_and_colours(spec, t, d), x0[idx], lo, hi,
+                                        (d,), max_steps=max_steps, has_aux=True)
+        return sol._replace(x=varpro.assemble(spec, sol.x, jax.lax.stop_gradient(cols)))
 
     return solve
 
@@ -125,6 +125,9 @@ def scan_fn(spec: Spec):
 
 def clear() -> None:
     """Forget every compiled function of this module (and JAX's caches): bounds the memory of a long process."""
+    from . import batch
+
     for fn in (solve_fn, summary_fn, scan_fn):
         fn.cache_clear()
+    batch.clear()
     jax.clear_caches()

@@ -16,12 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .linalg import spd_inverse
 from .problem import Spec, predict, residuals, residuals_from_prediction
 
 #: a normal-matrix eigenvalue this small against the largest marks a combination the data cannot determine
 CONDITION = 1e-8
 #: correlations beyond this are reported
 STRONG_CORRELATION = 0.995
+#: added to the unit diagonal of the normalised normal matrix before inverting it (pinv's rcond of old)
+RIDGE = 1e-14
 
 
 def summary(spec: Spec, x, d, has_sigma):
@@ -29,8 +32,9 @@ def summary(spec: Spec, x, d, has_sigma):
 
     Keys: ``rss`` (r.r), ``n_used``, ``rmse`` (of f - y over the fitted values),
     ``cov`` (P, P; NaN on rows of parameters at a bound), ``at_bound``, ``col_ok``
-    (the data depend on the parameter), ``eigval``/``eigvec`` of the
-    scale-normalised normal matrix.
+    (the data depend on the parameter), ``normal`` (the scale-normalised normal
+    matrix, whose eigen-decomposition the host takes for the identifiability
+    words: LAPACK stays out of the compiled code, see :mod:`.linalg`).
     """
     layout = spec.layout
     lo, hi = jnp.asarray(layout.lower), jnp.asarray(layout.upper)
@@ -48,16 +52,17 @@ def summary(spec: Spec, x, d, has_sigma):
     dof = jnp.maximum(n_used - jnp.sum(free), 1.0)
     s2 = jnp.where(has_sigma, 1.0, rss / dof)
     scale = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 1e-300))
-    a = jnp.where(both, jtj / jnp.outer(scale, scale), jnp.eye(len(x), dtype=x.dtype))
-    inv = jnp.linalg.pinv(a, rtol=1e-14, hermitian=True) / jnp.outer(scale, scale)
+    normal = jtj / jnp.outer(scale, scale)
+    a = jnp.where(both, normal, jnp.eye(len(x), dtype=x.dtype))
+    # a direction the data do not determine (pivot ~ 0) gets a huge variance, not pinv's silent 0
+    inv = spd_inverse(a + RIDGE * jnp.eye(len(x), dtype=x.dtype)) / jnp.outer(scale, scale)
     cov = jnp.where(both, s2 * inv, jnp.nan)
-    eigval, eigvec = jnp.linalg.eigh(jtj / jnp.outer(scale, scale))
     col = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 0.0))
     col_ok = col > 1e-9 * jnp.maximum(jnp.max(col), 1e-300)
     err = jnp.where(m > 0, f - d["y"], 0.0)
     rmse = jnp.sqrt(jnp.sum(err * err) / jnp.maximum(n_used, 1.0))
     return {"rss": rss, "n_used": n_used, "rmse": rmse, "cov": cov, "at_bound": at_bound, "col_ok": col_ok,
-            "eigval": eigval, "eigvec": eigvec}
+            "normal": normal}
 
 
 def stderr_and_corr(s: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +83,7 @@ def identifiability_warnings(labels, s: dict, corr: np.ndarray) -> list[str]:
     bad = [lab for lab, ok in zip(labels, col_ok) if not ok]
     if bad:
         out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
-    ev, vec = np.asarray(s["eigval"]), np.asarray(s["eigvec"])
+    ev, vec = np.linalg.eigh(np.asarray(s["normal"]))
     for k in np.flatnonzero(ev < CONDITION * max(ev.max(initial=0.0), 1e-300)):
         names = [lab for lab, v in zip(labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
         if len(names) > 1:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .linalg import cho_solve, cholesky
 from .problem import LINEAR_LOSSES, Spec
 
 #: 3^6: the bound patterns of at most six projected parameters are enumerated
@@ -71,7 +72,13 @@ def _basis(spec: Spec, theta, d):
 
 
 def _unit_values(spec: Spec, theta, d):
-    """The model at theta with the projected parameters at 0 and at each unit vector: (K+1, N[, C])."""
+    """The model at theta with the projected parameters at 0, then its derivative in each of them: the
+    offset B0 and the basis B of f = B0 + B c, stacked (K+1, N[, C]).
+
+    f is affine in the projected parameters, so the basis is the forward derivative
+    at 0: one evaluation carrying K tangents (the lobe's shape, D G, is computed once
+    and shared), where K + 1 evaluations at unit vectors measured about twice the work.
+    """
     sp = split(spec)
     layout, c = spec.layout, spec.n_channels
     k = len(sp.affine)
@@ -79,41 +86,21 @@ def _unit_values(spec: Spec, theta, d):
     if sp.theta_idx:
         x = x.at[np.array(sp.theta_idx)].set(theta)
     base = layout.unflatten(x)
-    units = jnp.concatenate([jnp.zeros((1, k)), jnp.eye(k)])  # (K+1, K)
 
-    def one(cvec):
+    def f(cvec):
         p = dict(base)
         for j, name in enumerate(sp.affine):
             p[name] = jnp.broadcast_to(cvec[j], (c,)) if sp.channel_theta else cvec[j]
-        return spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
+        v = spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
+        return v, v
 
-    return jax.vmap(one)(units)
+    jac, b0 = jax.jacfwd(f, has_aux=True)(jnp.zeros(k, theta.dtype))  # (N[, C], K), (N[, C])
+    return jnp.concatenate([b0[None], b0[None] + jnp.moveaxis(jac, -1, 0)])
 
 
 def patterns(k: int) -> np.ndarray:
     """All assignments of each projected parameter to free (0), lower (1) or upper (2)."""
     return np.array(list(itertools.product((0, 1, 2), repeat=k)), dtype=np.int32)
-
-
-def spd_solve(a, b):
-    """Solve a x = b for a small symmetric positive definite a by an unrolled Cholesky.
-
-    K is static and at most 6 here; unrolled elementwise arithmetic fuses with the rest of the
-    step, where a batched LAPACK call per pattern and channel measured slower on the CPU.
-    """
-    k = a.shape[-1]
-    chol = [[None] * k for _ in range(k)]
-    for i in range(k):
-        for j in range(i + 1):
-            v = a[i, j] - sum(chol[i][m] * chol[j][m] for m in range(j))
-            chol[i][j] = jnp.sqrt(jnp.maximum(v, 1e-300)) if i == j else v / chol[j][j]
-    y = []
-    for i in range(k):
-        y.append((b[i] - sum(chol[i][m] * y[m] for m in range(i))) / chol[i][i])
-    x = [None] * k
-    for i in reversed(range(k)):
-        x[i] = (y[i] - sum(chol[m][i] * x[m] for m in range(i + 1, k))) / chol[i][i]
-    return jnp.stack(x)
 
 
 def box_lstsq(gram, rhs, const, lo, hi, pats):
@@ -132,7 +119,7 @@ def box_lstsq(gram, rhs, const, lo, hi, pats):
         g = jnp.where(both, gram, 0.0) / (scale[:, None] * scale[None, :])
         g = g + jnp.diag(jnp.where(free, 1e-12, 1.0))
         b = jnp.where(free, rhs - gram @ jnp.where(free, 0.0, fixed), 0.0) / scale
-        c = jnp.where(free, spd_solve(g, b) / scale, fixed)
+        c = jnp.where(free, cho_solve(cholesky(g), b) / scale, fixed)
         feasible = jnp.all(jnp.where(free, (c >= lo - 1e-12) & (c <= hi + 1e-12), True))
         cost = c @ gram @ c - 2.0 * rhs @ c + const
         return jnp.clip(c, lo, hi), jnp.where(feasible, cost, jnp.inf)
@@ -222,5 +209,10 @@ def assemble(spec: Spec, theta, cols):
 
 def residuals(spec: Spec, theta, d):
     """The weighted residuals (flat, N * C) at theta with the projected parameters at their optimum."""
-    _, f = project(spec, theta, d)
-    return (d["w"] * (f - d["y"])).ravel()
+    return residuals_and_colours(spec, theta, d)[0]
+
+
+def residuals_and_colours(spec: Spec, theta, d):
+    """The weighted residuals (flat) and the projected parameters (K, C) they are optimal for."""
+    cols, f = project(spec, theta, d)
+    return (d["w"] * (f - d["y"])).ravel(), cols

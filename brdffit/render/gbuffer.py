@@ -35,6 +35,7 @@ import numpy as np
 from ..errors import BrdfError
 from ..models import Model, get_model
 from . import raster
+from .. import aot
 from ._compile import counted
 from .scene import Camera, Mesh, Scene, as_scene
 
@@ -230,7 +231,7 @@ def _sample(tex, u, v):
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("needs",))
+@aot.jit("render/gbuffer", static_argnames=("needs",))
 @counted("gbuffer_assemble")
 def _assemble(objs, texs, *, needs: Needs):
     """Texture lookups per object, then depth compositing of several objects."""

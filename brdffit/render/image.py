@@ -17,16 +17,15 @@ the EXR default is ZIP, lossless, and half floats halve its size.
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..atomic import atomic_path
 from ..errors import BrdfError
+from .. import aot
 from ._compile import counted
 
 TONES = ("linear", "reinhard", "aces")
@@ -51,7 +50,7 @@ def encode_srgb(y):
     return jnp.where(y <= 0.0031308, 12.92 * y, high)
 
 
-@functools.partial(jax.jit, static_argnames=("tone",))
+@aot.jit("render/tonemap", static_argnames=("tone",))
 @counted("tonemap")
 def _tonemap(planes, scale, *, tone):
     return tuple(jnp.round(encode_srgb(_tone(p * scale, tone)) * 255.0).astype(jnp.uint8) for p in planes)

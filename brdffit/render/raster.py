@@ -1,5 +1,8 @@
 """Geometry kernels: analytic ray casting of spheres and planes, and a tiled rasterizer for meshes.
 
+(Over 400 lines: the two rasterizers, analytic shapes and tiled triangle meshes, share their
+tiling, binning and G-buffer layout; split, each half would import most of the other.)
+
 Every kernel works on the covered 8x8 tiles only: a plane is a
 ``[tiles, 64]`` array (one row per tile, its pixels row-major), so empty
 tiles cost nothing in the geometry pass nor in the lighting pass, and no
@@ -41,13 +44,13 @@ from frame to frame.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import aot
 from ._compile import counted
 from .scene import Camera, Mesh, Plane, Sphere
 
@@ -164,7 +167,7 @@ def _finish(out, mask, t, n, p, tb, uv, needs_tangents):
 
 
 # --- analytic shapes -----------------------------------------------------------
-@functools.partial(jax.jit, static_argnames=("kind", "size", "tangents", "uv"))
+@aot.jit("render/cast", static_argnames=("kind", "size", "tangents", "uv"))
 @counted("cast")
 def _cast(cam, m, minv, extent, tiles, *, kind, size, tangents, uv):
     x_pix, y_pix, in_image = _pixels(tiles, size, cam.dtype)
@@ -316,7 +319,7 @@ def mesh_arrays(mesh: Mesh, dtype, tangents: bool, uv: bool) -> MeshArrays:
     return cache[key]
 
 
-@functools.partial(jax.jit, static_argnames=("size", "cull"))
+@aot.jit("render/mesh_setup", static_argnames=("size", "cull"))
 @counted("mesh_setup")
 def _setup(v, f, cam, m, *, size, cull=True):
     """Per-vertex world and screen positions; per-triangle edge planes, cull flags, tile boxes.
@@ -422,7 +425,7 @@ def bin_triangles(visible: np.ndarray, box: np.ndarray, n_faces: int, size, capa
     return table, item_tile, needed, np.flatnonzero(per_tile).astype(np.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("size", "tangents", "uv"))
+@aot.jit("render/mesh_raster", static_argnames=("size", "tangents", "uv"))
 @counted("mesh_raster")
 def _raster(table, item_seg, coef, pw, f, nrm, tan, uvs, cam, m, minv, tiles, *, size, tangents, uv):
     """Depth test and resolve over ``tiles``; ``item_seg`` is each item's row in ``tiles``."""

@@ -1,5 +1,8 @@
 """What the renderer draws: camera, lights, objects, textures and Wavefront OBJ meshes.
 
+(Over 400 lines: the scene description and the OBJ reader that builds its meshes belong together;
+two thirds of the OBJ part is the vectorized fast path and the line-by-line path that names errors.)
+
 Everything here is a small frozen dataclass of plain floats (hashable, cheap to
 compare), so that a :class:`~brdffit.render.Renderer` can tell which pass a
 change invalidates: a new camera or object re-runs the geometry pass, new
@@ -25,6 +28,7 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from ..atomic import write_text
 from ..errors import BrdfError
 
 
@@ -600,8 +604,7 @@ def write_obj(path: str | os.PathLike, mesh: Mesh) -> None:
         parts.append("".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n" for a, b, c in f))
     else:
         parts.append("".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in f))
-    with open(path, "w") as fh:
-        fh.write("".join(parts))
+    write_text(path, "".join(parts))
 
 
 def as_scene(scene: Scene | Object | Shape | str | os.PathLike | Sequence[Object]) -> Scene:

@@ -38,7 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import BrdfError
-from ..models import Model, as_param_arrays, get_model
+from ..models import Model, as_param_arrays, get_model, is_builtin
+from .. import aot
 from ._compile import counted
 from .gbuffer import GBuffer, slots
 from .image import encode_srgb, tonemap, write_exr, write_png
@@ -204,7 +205,7 @@ def _shade_pixels(planes, params, lpos, lrgb, n_active, eye, ambient, background
     return tuple(out)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "size"))
+@aot.jit("render/lighting", static_argnames=("model", "size"), enabled=lambda s: is_builtin(s["model"]))
 @counted("lighting")
 def _shade(planes, params, lpos, lrgb, n_active, eye, ambient, background, tiles, *, model: Model, size):
     """Shade the G-buffer's tiles, then lay them out as [H, W] planes on the background."""

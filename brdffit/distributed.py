@@ -1,0 +1,70 @@
+"""Past one machine: a folder's files as tasks on a Dask cluster (or any ``concurrent.futures`` executor).
+
+Each task is one chunk of input files, fitted by :func:`brdffit.folder.fit_files`
+on a worker: the same compiled chunks as a single process (the executables are
+loaded from brdffit's cache on each worker), the same fit files, written
+atomically into the shared output folder.  The cluster's scheduler owns the
+tasks: when a worker dies, the scheduler runs its tasks again on another one
+(Dask reschedules the tasks of a lost worker; a nanny restarts the worker),
+and since every output is written whole or not at all, nothing is lost and
+nothing is half-written.
+
+Why Dask, not Ray (measured here, ``benchmarks/distributed.py``): distributed
+is a pure-Python wheel beside dask (Ray is an 80 MB wheel with its own
+raylet and object store), and a two-worker local cluster started and ran an
+empty task in a fraction of Ray's time; the tasks here are coarse (a chunk of
+files, seconds each), so neither's per-task overhead matters and the lighter
+engine wins.
+
+A real cluster: start a scheduler (``dask scheduler``) and workers
+(``dask worker tcp://SCHEDULER:8786 --nthreads 1``, one per core, each with
+brdffit installed and the sample and output folders mounted at the same
+paths), then ``brdffit fit FOLDER -o OUT --scheduler tcp://SCHEDULER:8786``.
+``--workers N`` starts a local cluster of N worker processes instead.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+
+def local_cluster(workers: int):
+    """A Dask client on a local cluster of ``workers`` processes of one thread each."""
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    return Client(cluster)
+
+
+def connect(address: str):
+    """A Dask client of the scheduler at ``address`` (``tcp://host:8786``)."""
+    from distributed import Client
+
+    return Client(address)
+
+
+def _is_dask(executor) -> bool:
+    return type(executor).__module__.startswith("distributed")
+
+
+def run_tasks(executor, src: str, names: Sequence[str], out: str, options, chunk: int,
+              progress: Callable[[int], None] | None = None) -> list[dict]:
+    """Fit ``names`` as tasks of ``chunk`` files each on ``executor``; the summary rows of all of them."""
+    from .folder import fit_files
+
+    tasks = [list(names[i:i + chunk]) for i in range(0, len(names), chunk)]
+    if _is_dask(executor):
+        from distributed import as_completed
+
+        futures = [executor.submit(fit_files, src, t, out, options, chunk, pure=False, retries=2) for t in tasks]
+    else:
+        from concurrent.futures import as_completed
+
+        futures = [executor.submit(fit_files, src, t, out, options, chunk) for t in tasks]
+    sizes = {f: len(t) for f, t in zip(futures, tasks)}
+    rows: list[dict] = []
+    for f in as_completed(futures):
+        rows.extend(f.result())
+        if progress:
+            progress(sizes[f])
+    return rows

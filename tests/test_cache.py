@@ -1,0 +1,93 @@
+"""The executable cache: a second process skips compiling; corrupt, missing, read-only or shared caches are safe."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+
+from brdffit import aot, io, synth
+
+
+@pytest.fixture(scope="module")
+def sample_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cache") / "s.csv"
+    s, _ = synth.generate("cook_torrance", {"kd": [0.4, 0.3, 0.2]}, "hemisphere", seed=0, n=300,
+                          noise=synth.Instrument(gain=0.01, floor=1e-3))
+    io.write_csv(p, s)
+    return p
+
+
+def _fit(sample, out, cache, wait=True):
+    env = {**os.environ, "BRDFFIT_CACHE_DIR": str(cache), "JAX_LOG_COMPILES": "1"}
+    env.pop("BRDFFIT_NO_CACHE", None)
+    cmd = [sys.executable, "-m", "brdffit.cli.main", "fit", str(sample), "--model", "cook_torrance", "-o", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    return p.communicate(timeout=600) + (p.returncode,) if wait else p
+
+
+def _compiles(stderr):
+    return sum(1 for line in stderr.splitlines() if line.startswith("Compiling "))
+
+
+def _x(out):
+    return json.loads(out.read_text())["x"]
+
+
+def test_second_process_compiles_nothing_and_corrupt_entries_are_replaced(tmp_path, sample_file):
+    cache = tmp_path / "cache"
+    out, err, code = _fit(sample_file, tmp_path / "a.json", cache)
+    assert code == 0, err
+    assert _compiles(err) >= 3  # scan, solve, summary
+    entries = sorted((cache / "executables").iterdir())
+    assert len(entries) >= 3
+    _, err2, code = _fit(sample_file, tmp_path / "b.json", cache)
+    assert code == 0 and _compiles(err2) == 0, err2
+    assert _x(tmp_path / "a.json") == _x(tmp_path / "b.json")
+    for e in entries:  # a crash, a full disk, another build: garbage where an executable was
+        e.write_bytes(b"garbage")
+    _, err3, code = _fit(sample_file, tmp_path / "c.json", cache)
+    assert code == 0, err3
+    assert "warn" not in err3.lower().replace("jax_log_compiles", "")  # replaced quietly, not warned about
+    assert all(e.read_bytes() != b"garbage" for e in entries)  # ... and replaced
+    _, err4, code = _fit(sample_file, tmp_path / "d.json", cache)
+    assert code == 0 and _compiles(err4) == 0, err4  # not warned about, or recompiled, on every later run
+    assert _x(tmp_path / "d.json") == _x(tmp_path / "a.json")
+
+
+def test_a_cache_folder_that_cannot_be_made_only_costs_time(tmp_path, sample_file):
+    out, err, code = _fit(sample_file, tmp_path / "a.json", "/proc/brdffit-cannot-be-made")
+    assert code == 0, err
+    assert "warning" not in err.lower() and "Traceback" not in err
+
+
+def test_concurrent_processes_share_a_cache(tmp_path, sample_file):
+    cache = tmp_path / "cache"
+    procs = [_fit(sample_file, tmp_path / f"{k}.json", cache, wait=False) for k in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    assert _x(tmp_path / "0.json") == _x(tmp_path / "1.json")
+    _, err, code = _fit(sample_file, tmp_path / "2.json", cache)
+    assert code == 0 and _compiles(err) == 0, err  # whichever wrote last, the entries are whole
+    assert not [n for n in os.listdir(cache / "executables") if ".tmp" in n]
+
+
+def test_the_key_changes_with_jax_and_with_brdffit(monkeypatch):
+    import jax
+
+    aot.runtime_key.cache_clear()
+    base = aot.runtime_key()
+    monkeypatch.setattr(jax, "__version__", jax.__version__ + ".post1")
+    aot.runtime_key.cache_clear()
+    assert aot.runtime_key() != base
+    monkeypatch.undo()
+    aot.runtime_key.cache_clear()
+    assert aot.runtime_key() == base
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    aot.runtime_key.cache_clear()
+    assert aot.runtime_key() != base
+    monkeypatch.delenv("XLA_FLAGS")
+    aot.runtime_key.cache_clear()

@@ -1,0 +1,300 @@
+"""Hostile input and resource limits: nothing crashes, nothing is lost, nothing is silently wrong.
+
+One test (or more) per case the hostile tester reproduced; each failed before its fix.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_cli
+
+import brdffit
+from brdffit import fitting, io, synth
+from brdffit.errors import BrdfError, ResourceError
+
+DATA = os.path.join(ROOT, "data_synthetic")
+RED = os.path.join(DATA, "red_plastic.csv")
+NOISE = synth.Instrument(gain=0.01, floor=1e-3)
+
+
+def _strict(text):
+    def refuse(token):
+        raise ValueError(f"non-standard JSON token {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def _one_line_error(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stdout[-500:], r.stderr[-2000:])
+    err = r.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+def _no_leftovers(folder):
+    assert not [n for n in os.listdir(folder) if ".tmp" in n]
+
+
+# --- memory: estimated before anything is allocated ------------------------------------------------
+def test_generate_refuses_what_would_exhaust_memory(tmp_path):
+    out = tmp_path / "big.csv"
+    r = run_cli("generate", "--model", "ggx", "--geometry", "hemisphere", "--n", "100000000", "-o", out)
+    _one_line_error(r, "--n", "would need about", "GB")
+    assert not out.exists()
+
+
+def test_fit_refuses_a_multistart_that_would_exhaust_memory(tmp_path):
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", RED, "--starts", "100000", "-o", out)
+    _one_line_error(r, "--starts", "would need about")
+    assert not out.exists()
+
+
+def test_render_refuses_a_size_beyond_its_memory_limit(tmp_path):
+    out = tmp_path / "r.png"
+    r = run_cli("render", "--model", "lambert", "--size", "16384,16384", "--max-memory", "4G", "-o", out)
+    _one_line_error(r, "--size", "16384x16384", "4 GB")
+    assert not out.exists()
+
+
+def test_library_limits_name_the_option():
+    s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
+    with pytest.raises(ResourceError, match="lower starts"):
+        fitting.fit(s, "lambert", starts=50, max_memory="1M")
+    with pytest.raises(BrdfError, match="max_memory 'lots'"):
+        fitting.fit(s, "lambert", max_memory="lots")
+
+
+# --- data never silently changed -----------------------------------------------------------------------
+def test_merl_edge_positions_round_trip_into_their_own_bins(tmp_path):
+    """Samples at the bins' lower edges must be written into those bins, not the neighbours (337,530 of
+    1,458,000 were), so that a noise-free round trip returns the values it was given."""
+    s, truth = synth.generate("cook_torrance", {"kd": 0.2, "f0": 0.04, "roughness": 0.3}, "merl", seed=0,
+                              positions="edge", subsample=3)
+    path = tmp_path / "m.binary"
+    io.write_merl(path, s)
+    back = io.read_merl(path, positions="edge")
+    idx = io.merl_index(s.wi, s.wo)
+    np.testing.assert_allclose(back.values[idx], np.broadcast_to(s.values, (s.n, 3)), rtol=1e-12)
+    th, td, pd = io.merl_angles(None, "edge")
+    i, j, k = io.merl_bins(th, td, pd)
+    assert np.array_equal(k + 180 * (j + 90 * i), np.arange(io.MERL_SIZE))
+
+
+def test_an_extra_numeric_column_is_not_a_colour(tmp_path):
+    p = tmp_path / "t.csv"
+    p.write_text("theta_i,phi_i,theta_o,phi_o,r,g,b,temperature\n10,0,20,180,0.1,0.2,0.3,21.5\n"
+                 "20,0,30,180,0.2,0.3,0.4,21.7\n")
+    with pytest.raises(BrdfError, match="column 'temperature' is neither an angle, a sigma nor a channel"):
+        io.load_samples(p)
+    s = io.load_samples(p, channels=["r", "g", "b"])
+    assert s.channels == ("r", "g", "b") and s.provenance["ignored_columns"] == ["temperature"]
+    r = run_cli("fit", p, "--model", "lambert")
+    _one_line_error(r, "temperature", "--channels")
+
+
+def _fit_file(tmp_path, **edit):
+    out = tmp_path / "fit.json"
+    s, _ = synth.generate("cook_torrance", {"kd": [0.4, 0.3, 0.2]}, "hemisphere", seed=0, noise=NOISE, n=200)
+    src = tmp_path / "s.csv"
+    io.write_csv(src, s)
+    brdffit.save_fit(out, fitting.fit(s, "cook_torrance"), source=src)
+    doc = json.loads(out.read_text())
+    for k, v in edit.items():
+        if v is None:
+            doc.pop(k)
+        else:
+            doc[k] = v
+    out.write_text(json.dumps(doc))
+    return out
+
+
+def test_a_fit_without_params_does_not_render_grey_defaults(tmp_path):
+    fit = _fit_file(tmp_path, params=None)
+    r = run_cli("render", fit, "-o", tmp_path / "r.png", "--size", "32,32")
+    _one_line_error(r, "no 'params'")
+    assert not (tmp_path / "r.png").exists()
+
+
+@pytest.mark.parametrize("x, needle", [([float("nan")] * 7, "not finite"), ([0.1, 0.2], "'x' must be a list of 7"),
+                                       (["a"] * 7, "'x' must be a list of 7")])
+def test_plot_and_render_read_the_same_validated_fit(tmp_path, x, needle):
+    fit = _fit_file(tmp_path, x=x)
+    for cmd in (["plot", fit, "--kind", "slices", "-o", tmp_path / "p.png"],
+                ["render", fit, "-o", tmp_path / "r.png", "--size", "32,32"]):
+        r = run_cli(*cmd)
+        _one_line_error(r, needle)
+    assert not (tmp_path / "p.png").exists() and not (tmp_path / "r.png").exists()
+
+
+def test_plot_of_a_fit_whose_chain_is_not_a_chain(tmp_path):
+    fit = _fit_file(tmp_path, chain="bad.chain.npz")
+    (tmp_path / "bad.chain.npz").write_bytes(b"PK not a zip")
+    r = run_cli("plot", fit, "--kind", "corner", "-o", tmp_path / "c.png")
+    _one_line_error(r, "not a chain file")
+
+
+# --- strict JSON, honest convergence ---------------------------------------------------------------------
+def test_a_huge_value_gives_strict_json_and_no_convergence(tmp_path):
+    s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
+    p = tmp_path / "huge.csv"
+    io.write_csv(p, s)
+    lines = p.read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[4] = "1e300"
+    lines[3] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", p, "--model", "lambert", "-o", out)
+    assert r.returncode == 0, r.stderr
+    doc = _strict(out.read_text())
+    assert doc["converged"] is False and doc["rmse"] is None
+    assert "not finite" in r.stdout + r.stderr
+
+
+# --- one line, never a traceback ---------------------------------------------------------------------------
+@pytest.mark.parametrize("models", ["", ",", " , "])
+def test_empty_model_lists(models):
+    _one_line_error(run_cli("fit", RED, "--model", models), "no model named")
+
+
+def test_outputs_are_checked_before_any_work(tmp_path):
+    r = run_cli("fit", RED, "--mcmc", "-o", tmp_path / "missing" / "out.json")
+    _one_line_error(r, "does not exist")
+    assert "model " not in r.stdout  # no fit ran
+    _one_line_error(run_cli("fit", RED, "-o", ""), "empty file name")
+    _one_line_error(run_cli("render", "--model", "lambert", "-o", ""), "empty file name")
+    _one_line_error(run_cli("plot", RED, "-o", tmp_path / "x" / "p.png"), "does not exist")
+
+
+def _wait_for(proc, text, timeout=120):
+    t0 = time.time()
+    seen = ""
+    while time.time() - t0 < timeout:
+        line = proc.stdout.readline()
+        seen += line
+        if text in line:
+            return seen
+        if proc.poll() is not None:
+            break
+    raise AssertionError(f"never saw {text!r}: {seen[-2000:]}")
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupted_mcmc_leaves_nothing_and_says_one_line(tmp_path, sig, code):
+    """Ctrl-C (or SIGTERM) in the middle of MCMC: one line, the usual exit status, no traceback, no parameter
+    dump from emcee, and no fit file, chain or temporary file left."""
+    out = tmp_path / "fit.json"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "brdffit.cli.main", "fit", os.path.join(DATA, "matte_clay.csv"),
+                             "--model", "oren_nayar", "--mcmc", "--steps", "200000", "-o", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    try:
+        _wait_for(proc, "converged")  # the fit is printed: MCMC is running now
+        time.sleep(1.5)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, err
+    last = err.strip().splitlines()[-1]  # (the progress bar's lines come before it)
+    assert last == ("brdffit: interrupted" if sig == signal.SIGINT else "brdffit: terminated"), err
+    assert "Traceback" not in err and "emcee" not in err, err
+    assert not out.exists() and not (tmp_path / "fit.chain.npz").exists()
+    _no_leftovers(tmp_path)
+
+
+def test_an_atomic_write_killed_midway_is_cleaned_by_the_next(tmp_path):
+    """SIGKILL cannot be caught: the half-written temporary file of a dead writer is removed by the next write."""
+    from brdffit.atomic import write_text
+
+    target = tmp_path / "out.json"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a process that no longer exists
+    (tmp_path / f".out.json.{pid}.abc.tmp.json").write_text("half")
+    write_text(target, "{}\n")
+    assert target.read_text() == "{}\n"
+    _no_leftovers(tmp_path)
+
+
+# --- readers ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("sep", [";", "\t", " "])
+def test_other_separators_and_upper_case_headers(tmp_path, sep):
+    p = tmp_path / "s.csv"
+    p.write_text(sep.join(["THETA_I", "Phi_i", "theta_o", "phi_o", "value"]) + "\n"
+                 + sep.join(["10", "0", "20", "180", "0.3"]) + "\n")
+    s = io.load_samples(p)
+    assert s.n == 1 and s.values[0, 0] == 0.3
+
+
+def test_decimal_commas_are_named(tmp_path):
+    p = tmp_path / "s.csv"
+    p.write_text("theta_i;phi_i;theta_o;phi_o;value\n10;0;20;180;0,3\n")
+    with pytest.raises(BrdfError, match="decimal comma"):
+        io.load_samples(p)
+
+
+def test_astm_rows_separated_by_blanks_and_read_in_degrees(tmp_path):
+    p = tmp_path / "s.astm"
+    p.write_text("NUM_POINTS 2\nVARS theta_i phi_i theta_s phi_s R\n10 0 20 180 0.3\n20 0 30 180 0.4\n")
+    with pytest.raises(BrdfError, match=r"looks like degrees: read it with radians=False"):
+        io.load_samples(p)  # radians by default (the Cornell files)
+    s = io.load_samples(p, radians=False)
+    assert s.n == 2
+    r = run_cli("fit", p, "--model", "lambert")
+    _one_line_error(r, "--degrees")
+    assert "--radians" not in r.stderr  # a flag that was never given is not named
+    assert run_cli("fit", p, "--model", "lambert", "--degrees").returncode == 0
+
+
+# --- words ---------------------------------------------------------------------------------------------------
+def test_help_words():
+    r = run_cli("fit", "--help")
+    assert r.returncode == 0 and "--list-optimizers" not in r.stdout
+    for flag in ("--seed", "--max-steps", "--merl-positions"):
+        line = r.stdout[r.stdout.index(flag):].split("\n--")[0]
+        assert len(" ".join(line.split()[1:])) > 10, line  # has a help text
+
+
+def test_walkers_are_counted_against_every_sampled_parameter():
+    r = run_cli("fit", RED, "--model", "cook_torrance", "--mcmc", "--walkers", "10", "--noise-scale")
+    _one_line_error(r, "--walkers 10 is too few for 8 parameters (3 channels, noise scale)")
+
+
+def test_default_mcmc_is_long_enough():
+    from brdffit import mcmc
+
+    s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
+    post = mcmc.sample(s, fitting.fit(s, "lambert"), progress=False)
+    assert post.mcmc["long_enough"] and "too short" not in post.mcmc["message"]
+
+
+def test_warnings_print_one_line_without_source(tmp_path):
+    p = tmp_path / "neg.csv"
+    p.write_text("theta_i,phi_i,theta_o,phi_o,value\n10,0,20,180,-0.01\n20,0,30,180,0.3\n30,0,40,180,0.35\n")
+    r = run_cli("fit", p, "--model", "lambert")
+    assert r.returncode == 0, r.stderr
+    assert "brdffit fit: warning:" in r.stderr and ".py:" not in r.stderr and "warnings.warn" not in r.stderr
+
+
+def test_masked_bins_are_not_counted_as_samples():
+    from brdffit.cli.cmd_fit import print_fit
+
+    s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
+    mask = np.ones(s.values.shape, bool)
+    mask[:30] = False
+    r = fitting.fit(brdffit.SampleSet(s.wi, s.wo, s.values, sigma=s.sigma, mask=mask), "lambert")
+    import contextlib
+    import io as _io
+
+    buf = _io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        print_fit(r)
+    assert "70 values fitted (100 samples x 1 channels, 30 masked)" in buf.getvalue()
