@@ -47,11 +47,11 @@ def _is_dask(executor) -> bool:
     return type(executor).__module__.startswith("distributed")
 
 
-def run_tasks(executor, src: str, names: Sequence[str], out: str, options, chunk: int,
+def run_tasks(executor, task: Callable, src: str, names: Sequence[str], out: str, options, chunk: int,
               progress: Callable[[int], None] | None = None) -> list[dict]:
-    """Fit ``names`` as tasks of ``chunk`` files each on ``executor``; the summary rows of all of them."""
-    from .folder import fit_files
-
+    """Run ``task(src, names, out, options, chunk)`` (:func:`brdffit.folder.fit_files`) on ``executor`` for
+    chunks of ``chunk`` names; the summary rows of all of them."""
+    fit_files = task
     tasks = [list(names[i:i + chunk]) for i in range(0, len(names), chunk)]
     if _is_dask(executor):
         from distributed import as_completed

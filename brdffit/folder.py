@@ -272,7 +272,7 @@ def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: 
     else:
         from .distributed import run_tasks
 
-        rows = run_tasks(executor, src, todo, out, options, chunk, progress=bar.update)
+        rows = run_tasks(executor, fit_files, src, todo, out, options, chunk, progress=bar.update)
     bar.close()
     report.rows.extend(rows)
     report.failed = len({r["file"] for r in rows if r["status"] == "error"})

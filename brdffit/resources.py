@@ -91,7 +91,7 @@ def check(need: int, what: str, option: str | None, max_memory=None) -> int:
     limit = parse_size(max_memory) if max_memory is not None else int(SHARE * available())
     source = "the limit max_memory" if max_memory is not None else "the memory available now"
     if need > limit:
-        hint = f": lower {{option}}" if option else ""
+        hint = ": lower {option}" if option else ""
         raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(limit)}){hint}",
                             option)
     return need

@@ -210,7 +210,9 @@ def test_cli_batch_folder(tmp_path):
         io.write_csv(src / f"m{i}.csv", s)
     r = run_cli("fit", src, "--model", "lambert+ggx", "-o", tmp_path / "out", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert sorted(os.listdir(tmp_path / "out")) == ["m0.fit.json", "m1.fit.json", "m2.fit.json", "summary.csv"]
+    # each output keeps its input's whole name (m0.csv and m0.astm must not share one)
+    assert sorted(os.listdir(tmp_path / "out")) == ["m0.csv.fit.json", "m1.csv.fit.json", "m2.csv.fit.json",
+                                                   "summary.csv"]
 
 
 @pytest.mark.parametrize("args,needle", [

@@ -102,7 +102,7 @@ def test_dask_cluster_same_results_and_a_killed_worker_loses_nothing(tmp_path):
         out = tmp_path / "cluster"
         out.mkdir()
         names = folder.sample_files(str(src))
-        rows = distributed.run_tasks(client, str(src), names, str(out), opts, 1, progress=kill_one)
+        rows = distributed.run_tasks(client, folder.fit_files, str(src), names, str(out), opts, 1, progress=kill_one)
     finally:
         client.close()
         client.cluster.close()

@@ -24,41 +24,15 @@ from typing import Callable, Sequence
 import jax
 import numpy as np
 
-from ..aot import cached
 from ..errors import BrdfError
-from ..models import Model, get_model, is_builtin
+from ..models import Model, get_model
 from ..results import FitResult
 from ..samples import SampleSet
 from . import search as S
 from .problem import Spec, bucket, check_enough_samples, prepare_data
+from .solvers import mapped_fn as _batched
 from .solvers import scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, to_unit
-
-
-def _batched(fn_of_spec, spec: Spec, name: str, *fn_args):
-    """A per-set compiled function mapped over the sets of a chunk, itself compiled and kept on disk.
-
-    ``lax.map`` (a loop over the sets inside one compiled call), not ``vmap``:
-    vmapped, the iterative solve runs every set's lane until the slowest set
-    converges and its small matrix products become batched ones; measured on
-    64 cook_torrance sets of 2,560 x 3 values, the loop took half the time per
-    set of the vmap, and under a third of a call per set.
-    """
-    key = (name, spec, fn_args)
-    fn = _BATCHED.get(key)
-    if fn is None:
-        inner = fn_of_spec(spec, *fn_args).fn
-        fn = _BATCHED[key] = cached(f"batch/{name}/{spec.key}/{fn_args}",
-                                    jax.jit(lambda *a: jax.lax.map(lambda z: inner(*z), a)),
-                                    enabled=is_builtin(spec.model))
-    return fn
-
-
-_BATCHED: dict = {}
-
-
-def clear() -> None:
-    _BATCHED.clear()
 
 
 def _stack(dicts: Sequence[dict]) -> dict:

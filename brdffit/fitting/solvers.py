@@ -123,11 +123,31 @@ def scan_fn(spec: Spec):
     return cached(f"scan/{spec.key}/{project}", fn, enabled=is_builtin(spec.model))
 
 
+_MAPPED: dict = {}
+
+
+def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
+    """A per-set compiled function mapped over the sets of a chunk (a batch), compiled and kept on disk.
+
+    ``lax.map`` (a loop over the sets inside one compiled call), not ``vmap``:
+    vmapped, the iterative solve runs every set's lane until the slowest set
+    converges and its small matrix products become batched ones; measured on
+    64 cook_torrance sets of 2,560 x 3 values, the loop took half the time per
+    set of the vmap.
+    """
+    key = (name, spec, fn_args)
+    fn = _MAPPED.get(key)
+    if fn is None:
+        inner = fn_of_spec(spec, *fn_args).fn
+        fn = _MAPPED[key] = cached(f"mapped/{name}/{spec.key}/{fn_args}",
+                                   jax.jit(lambda *a: jax.lax.map(lambda z: inner(*z), a)),
+                                   enabled=is_builtin(spec.model))
+    return fn
+
+
 def clear() -> None:
     """Forget every compiled function of this module (and JAX's caches): bounds the memory of a long process."""
-    from . import batch
-
     for fn in (solve_fn, summary_fn, scan_fn):
         fn.cache_clear()
-    batch.clear()
+    _MAPPED.clear()
     jax.clear_caches()
