@@ -18,6 +18,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from .errors import OptionError
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -77,7 +79,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", encoding: str | None 
     is flushed and synced to disk before the rename.
     """
     if mode not in ("w", "wb"):
-        raise ValueError(f"atomic_write: mode must be 'w' or 'wb', not {mode!r}")
+        raise OptionError("mode", f"atomic_write: {{option}} must be 'w' or 'wb', not {mode!r}")
     kw = {} if "b" in mode else {"encoding": encoding, "newline": newline}
     with atomic_path(path) as tmp:
         with open(tmp, mode, **kw) as f:

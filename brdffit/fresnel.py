@@ -54,6 +54,11 @@ def conductor(eta, k, cos):
     return 0.5 * (rp + rs)
 
 
+def normal_reflectance(eta, k):
+    """R0 = ((eta - 1)^2 + k^2) / ((eta + 1)^2 + k^2): a conductor's reflectance at normal incidence (numpy)."""
+    return ((eta - 1.0) ** 2 + k * k) / ((eta + 1.0) ** 2 + k * k)
+
+
 def iso_f0(r, k):
     """The two indices eta of a conductor with normal-incidence reflectance ``r`` and extinction ``k``.
 

@@ -65,7 +65,7 @@ class Param:
 
     def __post_init__(self):
         if self.role and self.role not in ROLES:
-            raise ValueError(f"parameter '{self.name}': unknown role '{self.role}' (known: {', '.join(ROLES)})")
+            raise BrdfError(f"parameter '{self.name}': unknown role '{self.role}' (known: {', '.join(ROLES)})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +79,10 @@ class Surrogate:
 
     model: "Model"
     starts: Callable[[Mapping[str, np.ndarray]], list[dict]] = dataclasses.field(repr=False)
+    #: starts of this model from a solution of this model, tried once the first start has converged (a
+    #: conductor: the other conductors of each channel's f0 at the solved lobe, where the surrogate's lobe
+    #: misled the first start); None where the surrogate's map is enough
+    restarts: Callable[[Mapping[str, np.ndarray]], list[dict]] | None = dataclasses.field(default=None, repr=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,6 +336,12 @@ def conductor_starts(p: Mapping) -> list[dict]:
     return out
 
 
+def conductor_restarts(p: Mapping) -> list[dict]:
+    """Starts of a conductor lobe from a solution of it: the :func:`conductor_starts` of its own f0 and lobe."""
+    f0 = fresnel.normal_reflectance(np.asarray(p["eta"], float), np.asarray(p["k"], float))
+    return conductor_starts({**{n: v for n, v in p.items() if n not in ("eta", "k")}, "f0": f0})
+
+
 def _microfacet_model(name, d, v, conductor, cite, surrogate=None):
     fparams = (
         [Param("eta", 0.01, 10.0, 0.2, per_channel=True, doc="real part of the complex IOR", role="ior"),
@@ -353,7 +363,8 @@ def _microfacet_model(name, d, v, conductor, cite, surrogate=None):
         f"with the height-correlated Smith G2 of Heitz 2014 and {fr}."
     )
     return model(name, params, cite, anisotropic=True,
-                 surrogate=Surrogate(surrogate, conductor_starts) if surrogate is not None else None)(fn)
+                 surrogate=Surrogate(surrogate, conductor_starts, conductor_restarts) if surrogate is not None
+                 else None)(fn)
 
 
 _HEITZ = "Heitz 2014, 'Understanding the masking-shadowing function in microfacet-based BRDFs', JCGT, eq. 99"
@@ -525,7 +536,17 @@ def _sum_surrogate(lobes, names) -> Surrogate:
         k = max(len(c) for c in per_lobe)
         return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
 
-    return Surrogate(sur, starts)
+    def restarts(p):
+        per_lobe = []
+        for m, n in zip(lobes, names):
+            mine = {k[len(n) + 1:]: v for k, v in p.items() if k.startswith(n + ".")}
+            again = m.surrogate.restarts if m.surrogate else None
+            per_lobe.append([{f"{n}.{k}": v for k, v in d.items()} for d in (again(mine) if again else [mine])])
+        k = max(len(c) for c in per_lobe)
+        return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
+
+    has_restarts = any(m.surrogate and m.surrogate.restarts for m in lobes)
+    return Surrogate(sur, starts, restarts if has_restarts else None)
 
 
 def _lobe_names(lobes):
@@ -738,7 +759,7 @@ def _mi_conductor(name, beckmann):
     )
     return model(name, params, _MI_CITE.format("roughconductor", _MI_G1[beckmann]) +
                  "; Fresnel: Born and Wolf, Principles of Optics, 14.2", anisotropic=True,
-                 surrogate=Surrogate(sur, conductor_starts))(fn)
+                 surrogate=Surrogate(sur, conductor_starts, conductor_restarts))(fn)
 
 
 MITSUBA_ROUGHCONDUCTOR = _mi_conductor("mitsuba_roughconductor", False)

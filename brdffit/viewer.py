@@ -46,7 +46,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .angles import inplane
+from .angles import inplane, to_angles
 from .errors import BrdfError
 from .models import Model, list_models
 from .params import params_to_json
@@ -273,7 +273,7 @@ class Viewer:
         if slice_theta is not None:
             return float(slice_theta)
         if self.samples is not None:
-            th = np.round(np.degrees(np.arccos(np.clip(self.samples.wi[:, 2], -1, 1))))
+            th = np.round(np.degrees(to_angles(self.samples.wi)[0]))
             vals, counts = np.unique(th, return_counts=True)
             return float(vals[np.argmax(counts)])
         return 30.0

@@ -37,7 +37,6 @@ def filled(rows, columns=None):
                 pass  # a name, not a number
 
 
-@pytest.mark.slow
 def test_quick_bench_writes_every_column_and_the_plots(quick):
     rows = read_csv(quick / "results.csv")
     filled(rows, bench.FIT_COLUMNS)
@@ -52,7 +51,6 @@ def test_quick_bench_writes_every_column_and_the_plots(quick):
     assert not list(quick.glob(".*.tmp*")), "a temporary file was left behind"
 
 
-@pytest.mark.slow
 def test_baseline_agrees_with_ours_on_easy_data(quick):
     rows = read_csv(quick / "results.csv")
     easy = min(float(r["noise"]) for r in rows)

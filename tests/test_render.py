@@ -122,7 +122,7 @@ def test_shaded_pixel_equals_model_eval_on_its_gbuffer_entries(name, params, sce
             wi = d / np.linalg.norm(d)
             fval = np.asarray(model.eval(full, local_dirs(n, t, b, wi), local_dirs(n, t, b, wo)))
             expect += fval * irr * max(0.0, wi @ n)
-        diffuse = [s.name for s in model.params if s.name.split(".")[-1] in ("kd", "albedo")]
+        diffuse = [s.name for s in model.params if s.per_channel and s.role == "diffuse"]  # declared, not named
         expect += ambient * sum(np.broadcast_to(full[d], (3,)) for d in diffuse)
         np.testing.assert_allclose(rgb[rows[k], cols[k]], expect, rtol=2e-4, atol=1e-6)
 

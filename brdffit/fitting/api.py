@@ -35,8 +35,9 @@ OPTIMIZERS = {
     "lm": "brdffit's box-constrained Levenberg-Marquardt over all parameters (jitted)",
     **backends.OPTIMIZERS,
 }
-#: a reduced chi-square above this, with sigmas, means the fit does not explain the data
-CHI2_LIMIT = 10.0
+#: a reduced chi-square above this (or 5 of its standard deviations above 1, where that is more), with sigmas,
+#: means the fit does not explain the data: noise alone reaches 1 + 3 sqrt(2 / dof) once in a thousand fits
+CHI2_LIMIT = 2.0
 
 
 # --- options, checked once ------------------------------------------------------------------------
@@ -111,7 +112,8 @@ def result_of(spec: Spec, samples: SampleSet, x, summ: Mapping, steps: int, resu
         warns.append("the loss or a parameter is not finite: the data hold values the model cannot reach "
                      "(check for huge or invalid values)")
     explained = True
-    if samples.sigma is not None and spec.loss in LINEAR_LOSSES and finite and rss / dof > CHI2_LIMIT:
+    if samples.sigma is not None and spec.loss in LINEAR_LOSSES and finite and \
+            rss / dof > max(CHI2_LIMIT, 1.0 + 5.0 * math.sqrt(2.0 / dof)):
         explained = False
         warns.append(f"the fit does not explain the data within their sigmas (reduced chi-square {rss / dof:.3g}): "
                      f"a false minimum, outliers (a robust loss: huber), a model that does not fit, or sigmas too "

@@ -84,10 +84,10 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
     xs, cost, steps, res = (np.asarray(a) for a in (sol.x, sol.cost, sol.steps, sol.result))
     cost = np.where(np.isfinite(cost), cost, np.inf)
     out = []
-    for i, ((st, first), (cands, unit, _)) in enumerate(zip(firsts, ranked)):
+    for i, ((st, first), (cands, unit, minima)) in enumerate(zip(firsts, ranked)):
         n = len(st)
-        out.append(S.conclude(spec, sets[i], datas[i], cands, unit, first, xs[i, :n], cost[i, :n], steps[i, :n],
-                              res[i, :n], seed, max_steps, method))
+        out.append(S.conclude(spec, sets[i], datas[i], datas[i], cands, unit, minima, first, xs[i, :n], cost[i, :n],
+                              steps[i, :n], res[i, :n], seed, max_steps, method))
     return out
 
 

@@ -17,12 +17,15 @@ most conductors.  The search, in the order a fit runs it:
    declared), the affine colours solved exactly at each point, on at most
    1,024 rows: the brightest quarter of the samples (a sharp lobe lives in a
    few of them) and an even stride through the rest.
-3. *Starts.*  The best candidates in distinct places (at least
-   :data:`MIN_DISTANCE` apart in the unit box) start the solver, two at once
-   (one vmapped call).  When they disagree and the grid's favourite lost, or
-   the data's sigmas say the fit does not explain them, :data:`MORE` further
-   starts run: an adaptive multi-start that stops where the best cost has
-   been found by several starts, without a blanket 64-start default.
+3. *Starts.*  The best candidate starts the solver.  The best competitive
+   local minimum of the scan in another place (at least :data:`MIN_DISTANCE`
+   apart in the unit box) gets a start of its own unless the data's sigmas
+   say the first fit already explains them.  When the second won, or the
+   sigmas say the best fit does not explain the data, up to :data:`MORE`
+   further candidates of the scan run one at a time, then, while the sigmas
+   still say unexplained, up to :data:`FILL` space-filling starts: an
+   adaptive multi-start that stops once the best cost has been found twice
+   and explains the data, without a blanket 64-start default.
 
 Losses that are not affine in the model (``huber``, ``log``, ...) search with
 ``wls`` and polish under their own loss.
@@ -47,8 +50,10 @@ GRID = {1: 48, 2: 16, 3: 8}
 HALTON = 512
 #: rows the scan sees: the brightest PEAK_ROWS and an even stride through the rest
 SCAN_ROWS, PEAK_ROWS = 1024, 256
-#: starts solved together first, and further starts when those are not conclusive
+#: basins tried before escalating (the best and the best competitive other one), and further starts after
 FIRST, MORE = 2, 6
+#: space-filling starts at most after the :data:`MORE` candidates, while the data stay unexplained
+FILL = 12
 #: candidates closer than this in the unit box count as the same basin
 MIN_DISTANCE = 0.12
 #: a second local minimum of the scan gets a start of its own when its cost is within this factor of the best
@@ -56,6 +61,8 @@ COMPETE = 10.0
 #: a chi-square this many of its standard deviations above its degrees of freedom (with sigmas: the
 #: noise cannot explain it, p < 0.0014) asks for more starts
 CHI2_SIGMAS = 3.0
+#: rounds of :func:`restart` at most (each one scan and, where it promises a lower cost, one solve)
+RESTARTS = 3
 #: relative cost difference under which two starts found the same optimum
 SAME = 1e-6
 
@@ -116,7 +123,7 @@ def _distinct(order: np.ndarray, unit: np.ndarray, k: int) -> list[int]:
     """Up to ``k`` of ``order`` (best first), each at least MIN_DISTANCE from those taken."""
     taken: list[int] = []
     for i in order:
-        if all(np.max(np.abs(unit[i] - unit[j])) >= MIN_DISTANCE for j in taken):
+        if all(np.max(np.abs(unit[i] - unit[j]), initial=0.0) >= MIN_DISTANCE for j in taken):
             taken.append(int(i))
             if len(taken) == k:
                 break
@@ -146,6 +153,9 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
         sur = Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
         prepare(sur, d_host, max_steps=max_steps)
         n_cand = len(spec.model.surrogate.starts(sur.layout.unflatten(sur.layout.default)))
+        if spec.model.surrogate.restarts is not None:  # restart() scans the solution with its candidates
+            n_again = len(spec.model.surrogate.restarts(spec.layout.unflatten(spec.layout.default)))
+            scan_fn(spec).prepare(np.zeros((n_again + 1, p)), rows)
     elif spec.loss not in LINEAR_LOSSES and can_project(Spec(spec.model, spec.n_channels, "wls")):
         prepare(Spec(spec.model, spec.n_channels, "wls"), d_host, max_steps=max_steps)
         n_cand = 0
@@ -227,16 +237,33 @@ def surrogate_spec(spec: Spec) -> Spec:
     return Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
 
 
-def surrogate_starts(spec: Spec, x_surrogate: np.ndarray) -> np.ndarray:
-    """Starts of ``spec``'s model mapped from its surrogate's optimum (G, P)."""
-    model, layout, c = spec.model, spec.layout, spec.n_channels
-    p = surrogate_spec(spec).layout.unflatten(x_surrogate)
+def _flat_starts(spec: Spec, dicts) -> np.ndarray:
+    """Parameter dicts of ``spec``'s model as clipped flat starts (G, P)."""
+    layout, c = spec.layout, spec.n_channels
     cands = []
-    for q in model.surrogate.starts(p):
+    for q in dicts:
         full = {s.name: np.broadcast_to(np.asarray(q[s.name], float), (c,)) if s.per_channel
-                else np.asarray(q[s.name], float) for s in model.params}
+                else np.asarray(q[s.name], float) for s in spec.model.params}
         cands.append(np.clip(layout.flatten(full), layout.lower, layout.upper))
     return np.array(cands)
+
+
+def surrogate_starts(spec: Spec, x_surrogate: np.ndarray) -> np.ndarray:
+    """Starts of ``spec``'s model mapped from its surrogate's optimum (G, P)."""
+    return _flat_starts(spec, spec.model.surrogate.starts(surrogate_spec(spec).layout.unflatten(x_surrogate)))
+
+
+def restart(spec: Spec, d_host: dict, x: np.ndarray) -> np.ndarray | None:
+    """A start of the surrogate's ``restarts`` map from the solution ``x`` whose scan cost is below x's own
+    (each channel taking its best: the channels are independent given the lobe), or None."""
+    again = spec.model.surrogate.restarts if spec.model.surrogate is not None else None
+    if again is None:
+        return None
+    both = np.concatenate([x[None], _flat_starts(spec, again(spec.layout.unflatten(x)))])
+    per = _costs(spec, both, scan_rows(d_host))
+    mixed = rank_surrogate(spec, both, per)[0][0]  # each channel: its own solution or a better conductor
+    mixed_cost = _costs(spec, np.concatenate([mixed[None], both[1:]]), scan_rows(d_host))[0].sum()
+    return mixed if mixed_cost < per[0].sum() * (1.0 - SAME) else None
 
 
 def rank_surrogate(spec: Spec, cands: np.ndarray, per: np.ndarray):
@@ -291,49 +318,101 @@ def _solve(spec: Spec, starts: np.ndarray, d: dict, max_steps: int, method: str 
     return np.asarray(sol.x), np.where(np.isfinite(cost), cost, np.inf), np.asarray(sol.steps), np.asarray(sol.result)
 
 
-def _unexplained(spec: Spec, samples: SampleSet, cost: float) -> bool:
-    """Whether the data's sigmas say the cost is too high to be noise (chi-square test, CHI2_SIGMAS)."""
-    if samples.sigma is None or spec.loss not in LINEAR_LOSSES or not math.isfinite(cost):
+def _testable(spec: Spec, samples: SampleSet) -> bool:
+    """Whether the cost can be tested against the noise: the data carry sigmas and the loss is theirs."""
+    return samples.sigma is not None and spec.loss in LINEAR_LOSSES
+
+
+def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CHI2_SIGMAS) -> bool:
+    """Whether the data's sigmas say the cost is too high to be noise: the chi-square more than ``sigmas`` of
+    its standard deviations above its degrees of freedom."""
+    if not _testable(spec, samples) or not math.isfinite(cost):
         return False
     chi2 = 2.0 * cost
     if samples.weights is not None:  # solid-angle weights scale the residuals: undo their mean
         w = np.broadcast_to(samples.weights[:, None], samples.mask.shape)[samples.mask]
         chi2 /= max(float(np.mean(w)), 1e-300)
     dof = max(int(samples.mask.sum()) - spec.layout.size, 1)
-    return chi2 > dof + CHI2_SIGMAS * math.sqrt(2.0 * dof)
+    return chi2 > dof + sigmas * math.sqrt(2.0 * dof)
 
 
 def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=None) -> tuple[np.ndarray, list]:
-    """The starts solved first: the best candidate, and a second competitive local minimum of the scan where
-    there is one (one start where the scan shows a single basin: measured 1.5x faster, the common case of a
-    1-D shape), then the user's extra starts.  Returns (starts, indices of the candidates used)."""
-    order = np.arange(len(cands))
-    first = _distinct(np.concatenate([[0], order[1:][minima[1:]]]), unit, FIRST)
-    starts = cands[first]
+    """The start solved first: the best candidate, with the user's extra starts.  Returns (starts, [0])."""
+    starts = cands[:1]
     if extra is not None and len(extra):
         starts = np.concatenate([starts, extra])
-    return starts, first
+    return starts, [0]
 
 
-def conclude(spec: Spec, samples: SampleSet, d: dict, cands, unit, first, xs, costs, steps, results, seed: int,
-             max_steps: int, method: str | None) -> Outcome:
-    """From the first starts' solutions to the outcome: more starts where those are not conclusive."""
-    best = int(np.argmin(costs))
+def _worth_a_second(spec: Spec, samples: SampleSet, cost: float) -> bool:
+    """Whether the scan's second basin deserves a start: always without sigmas (nothing else can tell a
+    false minimum), with sigmas when the chi-square is more than one standard deviation above its degrees
+    of freedom (16% of right fits; a false minimum's excess is far larger)."""
+    return not _testable(spec, samples) or _unexplained(spec, samples, cost, sigmas=1.0)
+
+
+def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit, minima, first, xs, costs, steps, results,
+             seed: int, max_steps: int, method: str | None) -> Outcome:
+    """From the first start's solution to the outcome: a second basin and further starts where needed.
+
+    One start at a time (each its own compiled call: no lane waits for a slower one): first the model's
+    :func:`restart` from the solution while it lowers the cost; then the best competitive
+    second local minimum of the scan where :func:`_worth_a_second`; then, where the data's sigmas say the best
+    is not explained by the noise (3 standard deviations), or the second start won, or the best start stalled
+    (no convergence test passed), or nothing is finite, up
+    to :data:`MORE` distinct candidates and space-filling starts, stopping as soon as the best cost has been
+    reached by two starts, converged, and explains the data: an adaptive multi-start.
+    """
+    xs, costs, steps, results = list(xs), list(costs), list(steps), list(results)
+
+    def run(x0):
+        x2, c2, s2, r2 = _solve(spec, x0[None], d, max_steps, method)
+        xs.append(x2[0])
+        costs.append(c2[0])
+        steps.append(s2[0])
+        results.append(r2[0])
+
+    for _ in range(RESTARTS):  # a conductor's other conductors of the same f0 at the solved lobe
+        x0 = restart(spec, d_host, xs[int(np.argmin(costs))])
+        if x0 is None:
+            break
+        before = min(costs)
+        run(x0)
+        if not costs[-1] < before * (1.0 - SAME):
+            break
+    tried = list(first)
+    second = [i for i in _distinct(np.concatenate([[0], np.flatnonzero(minima)]), unit, FIRST) if i not in tried]
+    second_won = False
+    if second and _worth_a_second(spec, samples, min(costs)):
+        before = min(costs)
+        run(cands[second[0]])
+        tried.append(second[0])
+        second_won = costs[-1] < before * (1.0 - SAME)
+    def settled() -> bool:  # the best start ended with a convergence test passed
+        return bool(RESULTS(int(results[int(np.argmin(costs))])).converged)
+
+    best = float(min(costs))
     escalated = False
-    suspect = _unexplained(spec, samples, costs[best])
-    disagree = len(costs) > 1 and costs[best] < costs[0] * (1.0 - SAME) - 1e-300
-    if suspect or disagree or not np.isfinite(costs[best]):
-        more = [i for i in _distinct(np.arange(len(cands)), unit, FIRST + MORE) if i not in first]
-        fill = MORE - len(more)
-        pool = cands[more]
-        if fill > 0:  # too few distinct candidates: space-filling starts over the whole box
-            pool = np.concatenate([pool, from_unit(spec.layout, design(fill, spec.layout.size, seed + 7))])
-        for k in range(0, MORE, FIRST):  # in calls of FIRST starts: one compiled solve for all of them
-            x2, c2, s2, r2 = _solve(spec, pool[k:k + FIRST], d, max_steps, method)
-            xs, costs = np.concatenate([xs, x2]), np.concatenate([costs, c2])
-            steps, results = np.concatenate([steps, s2]), np.concatenate([results, r2])
-        best = int(np.argmin(costs))
+    if _unexplained(spec, samples, best) or second_won or not np.isfinite(best) or not settled():
         escalated = True
+        more = [i for i in _distinct(np.arange(len(cands)), unit, len(tried) + MORE) if i not in tried][:MORE]
+        # then space-filling starts over the whole box: used where the scan's candidates all lie in wrong basins
+        # (the sigmas still say unexplained) or too few are distinct
+        fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
+        pool = np.concatenate([cands[more], fill])
+        for j, x0 in enumerate(pool):
+            if j >= MORE and not _unexplained(spec, samples, float(np.nanmin(np.asarray(costs, float)))) and \
+                    np.isfinite(np.nanmin(np.asarray(costs, float))) and settled():
+                break  # the space-filling starts are for data still unexplained, or nothing finite or settled
+            run(x0)
+            c = np.asarray(costs)
+            b = float(c.min())
+            if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
+                    not _unexplained(spec, samples, b) and settled():
+                break  # the best cost found twice, and the data explained: enough
+    xs, costs = np.asarray(xs), np.where(np.isfinite(costs), np.asarray(costs, float), np.inf)
+    steps, results = np.asarray(steps), np.asarray(results)
+    best = int(np.argmin(costs))
     found = int(np.sum(costs <= costs[best] * (1.0 + SAME) + 1e-300)) if np.isfinite(costs[best]) else 0
     return Outcome(xs[best], float(costs[best]), int(steps.sum()),
                    int(results[best]) if np.isfinite(costs[best]) else int(RESULTS.NONFINITE),
@@ -350,4 +429,5 @@ def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0,
     cands, unit, minima = candidates(spec, samples, d_host, d, seed, max_steps)
     starts, first = first_starts(cands, unit, minima, extra)
     xs, costs, steps, results = _solve(spec, starts, d, max_steps, method)
-    return conclude(spec, samples, d, cands, unit, first, xs, costs, steps, results, seed, max_steps, method)
+    return conclude(spec, samples, d_host, d, cands, unit, minima, first, xs, costs, steps, results, seed, max_steps,
+                    method)
