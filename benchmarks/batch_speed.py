@@ -48,9 +48,11 @@ def compare(sets, repeat: int = 3) -> dict:
     lo, hi = np.zeros(7), np.ones(7)
     lo[6] = 1e-4
 
+    def res(x, s):
+        return ((numpy_cook_torrance(x, s.wi, s.wo) - s.values) / s.sigma).ravel()
+
     def scipy_one(s):
-        return least_squares(lambda x: ((numpy_cook_torrance(x, s.wi, s.wo) - s.values) / s.sigma).ravel(), x0,
-                             bounds=(lo, hi), method="trf").x
+        return least_squares(res, x0, args=(s,), bounds=(lo, hi), method="trf").x
 
     fitting.fit_batch(sets, "cook_torrance", progress=False)
     [fitting.fit(s, "cook_torrance") for s in sets[:5]]
@@ -66,10 +68,17 @@ def compare(sets, repeat: int = 3) -> dict:
     base = [scipy_one(s) for s in sets]
     times["scipy"].append(time.perf_counter() - t0)
     diff = max(float(np.max(np.abs(b.x - s.x) / np.maximum(np.abs(s.x), 1e-3))) for b, s in zip(batch, single))
-    base_diff = max(float(np.max(np.abs(b.x - x) / np.maximum(np.abs(x), 1e-3))) for b, x in zip(batch, base))
+    # scipy from the defaults can stop in a false minimum: compare parameters where it reached our cost
+    cost = [(float(res(b.x, s) @ res(b.x, s)), float(res(x, s) @ res(x, s))) for b, x, s in zip(batch, base, sets)]
+    worse = [i for i, (ours, theirs) in enumerate(cost) if theirs > ours * (1 + 1e-6)]
+    better = [i for i, (ours, theirs) in enumerate(cost) if ours > theirs * (1 + 1e-6)]
+    same = [i for i in range(len(sets)) if i not in worse and i not in better]
+    base_diff = max((float(np.max(np.abs(batch[i].x - base[i]) / np.maximum(np.abs(base[i]), 1e-3)))
+                     for i in same), default=float("nan"))
     t = {k: min(v) for k, v in times.items()}
     return {"sets": len(sets), **{f"{k}_s": v for k, v in t.items()}, "loop_over_batch": t["loop"] / t["batch"],
-            "scipy_over_batch": t["scipy"] / t["batch"], "max_rel_diff_single": diff, "max_rel_diff_scipy": base_diff}
+            "scipy_over_batch": t["scipy"] / t["batch"], "max_rel_diff_single": diff, "max_rel_diff_scipy": base_diff,
+            "scipy_worse": len(worse), "scipy_better": len(better)}
 
 
 def curve(sizes, n: int, out: str | None) -> list[dict]:
@@ -81,6 +90,8 @@ def curve(sizes, n: int, out: str | None) -> list[dict]:
     rows = []
     for k in sizes:
         chunk = min(k, 128)
+        if k <= 128:  # each chunk size compiles once: time the warm call
+            fitting.fit_batch(pool[:k], "cook_torrance", progress=False, chunk=chunk)
         t0 = time.perf_counter()
         fitting.fit_batch(pool[:k], "cook_torrance", progress=False, chunk=chunk)
         dt = time.perf_counter() - t0
@@ -122,7 +133,9 @@ def main(argv=None) -> int:
     print(f"  loop of fit      {r['loop_s']:8.3f} s   ({r['loop_over_batch']:.1f}x the batch)")
     print(f"  loop of scipy    {r['scipy_s']:8.3f} s   ({r['scipy_over_batch']:.1f}x the batch)")
     print(f"  largest relative difference of the batch from single fits {r['max_rel_diff_single']:.1e}, "
-          f"from scipy {r['max_rel_diff_scipy']:.1e}")
+          f"from scipy {r['max_rel_diff_scipy']:.1e} where scipy reached the same cost "
+          f"({r['sets'] - r['scipy_worse'] - r['scipy_better']} sets; scipy stopped at a higher cost on "
+          f"{r['scipy_worse']}, a lower one on {r['scipy_better']})")
     if args.curve:
         print("curve:")
         curve([int(k) for k in args.curve.split(",")], args.curve_n, args.output)

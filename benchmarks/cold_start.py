@@ -1,6 +1,6 @@
 """Cold start: a one-shot ``brdffit fit`` as a fresh process, against the 30-line scipy script a user would write.
 
-    python benchmarks/cold_start.py [--pairs 15] [--first-runs] [-o OUT.md]
+    python benchmarks/cold_start.py [--pairs 15] [--first-runs [--models first|all|M,...]] [-o OUT.md]
 
 1. *Paired*: ``brdffit fit data_synthetic/red_plastic.csv --model cook_torrance -o fit.json`` and
    ``benchmarks/scipy_fit.py`` (reads the same CSV, fits the same model with scipy's least_squares on a numpy
@@ -92,6 +92,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--pairs", type=int, default=15)
     ap.add_argument("--first-runs", action="store_true", help="also the first run of each model (slow)")
+    ap.add_argument("--models", default="first",
+                    help="models of --first-runs: 'first' (the thesis's six and ggx), 'all' (every model and sum "
+                         "of brdffit.sweep) or a comma-separated list")
     ap.add_argument("-o", "--output", help="also write the tables as markdown")
     args = ap.parse_args(argv)
     lines = []
@@ -111,7 +114,16 @@ def main(argv=None) -> int:
         print("\n".join(more), flush=True)
         lines += more
         if args.first_runs:
-            rows = first_runs(tmp) if args.first_runs else []
+            if args.models == "first":
+                models = FIRST_MODELS
+            elif args.models == "all":
+                sys.path.insert(0, ROOT)
+                from brdffit import sweep
+
+                models = tuple(sweep.models())
+            else:
+                models = tuple(args.models.split(","))
+            rows = first_runs(tmp, models)
             lines += ["| model | first run after install s | second run s |", "|---|---|---|"]
             lines += [f"| {r['model']} | {r['first_s']:.2f} | {r['second_s']:.2f} |" for r in rows]
     if args.output:

@@ -9,12 +9,14 @@ tasks: when a worker dies, the scheduler runs its tasks again on another one
 and since every output is written whole or not at all, nothing is lost and
 nothing is half-written.
 
-Why Dask, not Ray (measured here, ``benchmarks/distributed.py``): distributed
-is a pure-Python wheel beside dask (Ray is an 80 MB wheel with its own
-raylet and object store), and a two-worker local cluster started and ran an
-empty task in a fraction of Ray's time; the tasks here are coarse (a chunk of
-files, seconds each), so neither's per-task overhead matters and the lighter
-engine wins.
+Why Dask, not Ray (measured here, ``benchmarks/distributed.py``, medians of 3
+fresh processes, Dask 2026.11.0 against Ray 2.60.0): a local cluster of two
+one-thread workers starts in 0.45 s against Ray's 2.46 s and stops in 0.17 s
+against 1.35 s (a whole import-start-run-stop cycle 1.3 s against 4.4 s);
+Ray's per-task overhead is lower (200 empty tasks 0.24 s against 0.37 s), but
+the tasks here are coarse (a chunk of files, seconds each), so 0.7 ms a task
+does not matter while start-up does.  Dask's distributed is also a pure-Python
+wheel beside dask; Ray is a large wheel with its own raylet and object store.
 
 A real cluster: start a scheduler (``dask scheduler``) and workers
 (``dask worker tcp://SCHEDULER:8786 --nthreads 1``, one per core, each with

@@ -97,7 +97,6 @@ def test_stress_grid_covers_bounds_and_directions():
 CASES = stress.fit_cases()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("case", [
     pytest.param(c, id=c.name, marks=[pytest.mark.xfail(
         strict=True, reason="silently wrong today: needs a warning in fitting.py (chi2/dof >> 1, or a "

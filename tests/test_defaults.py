@@ -48,6 +48,22 @@ def test_default_fit_finds_the_global_optimum_full_size(model):
     assert not wrong, wrong
 
 
+def test_two_lobes_on_sparse_data_reach_the_optimum_or_say_so():
+    """A case of the full-size sweep that ended silently wrong (reduced chi-square 3.9 reported as converged,
+    every candidate of the scan in a wrong basin): the escalation's space-filling starts find the optimum,
+    and a fit that explains the data no better is never called converged."""
+    case = next(c for c in sweep.cases("ggx+ggx", 20, seed=1) if c.name == "ggx+ggx/sparse/1010")
+    s = sweep.make(case, small=False)
+    v = sweep.judge(case, s, fitting.fit(s, "ggx+ggx"))
+    assert v["right"], v
+    # the false minimum the default fit reported as converged before (a solve from it stays there)
+    trap = {"ggx.kd": [0.487, 0.503, 0.432], "ggx.f0": [0.334, 0.318, 0.302], "ggx.alpha_x": 0.504,
+            "ggx.alpha_y": 0.799, "ggx2.f0": [0.0, 0.0, 0.0], "ggx2.alpha_x": 0.158, "ggx2.alpha_y": 0.0217}
+    wrong = fitting.fit(s, "ggx+ggx", x0=trap)
+    assert sweep.judge(case, s, wrong)["chi2_fit"] > 2 * v["chi2_true"]
+    assert not wrong.converged and any("does not explain the data" in w for w in wrong.warnings)
+
+
 def _separable_ggx_conductor(wi, wo, alpha, eta, k):
     """Mitsuba's and pbrt's rough conductor, written here from the formulas: isotropic GGX D, the *separable*
     Smith masking G1(wi) G1(wo) (not brdffit's height-correlated G2), the exact conductor Fresnel of eta + i k."""

@@ -94,10 +94,12 @@ def check_enough_samples(samples: SampleSet, model: Model, n_params: int | None 
 
 
 def bucket(n: int) -> int:
-    """Pad sizes to a few shapes so that repeated fits reuse compiled code: 256 and 1,024 rows for small
+    """Pad sizes to a few shapes so that repeated fits reuse compiled code: 256, 512 and 1,024 rows for small
     sets (the compiled code costs more than their padding), then at most 25% waste."""
     if n <= 256:
         return 256
+    if n <= 512:
+        return 512
     if n <= 1024:
         return 1024
     p = 2 ** math.floor(math.log2(n))

@@ -1,5 +1,8 @@
 """The global search of a default fit: where the local solver starts, and when one start is not enough.
 
+(Over 400 lines: the scan, its candidates, the surrogates' restarts and the adaptive multi-start are one
+algorithm, read best top to bottom.)
+
 Measured (``benchmarks/default_fit.py``, ``docs/benchmarks.md``): one
 data-driven start lands in a false minimum on sharp lobes, sparse data and
 most conductors.  The search, in the order a fit runs it:
@@ -23,7 +26,8 @@ most conductors.  The search, in the order a fit runs it:
    say the first fit already explains them.  When the second won, or the
    sigmas say the best fit does not explain the data, up to :data:`MORE`
    further candidates of the scan run one at a time, then, while the sigmas
-   still say unexplained, up to :data:`FILL` space-filling starts: an
+   still say unexplained, up to :data:`FILL` space-filling starts (ending
+   after :data:`PATIENCE` in a row that found nothing lower): an
    adaptive multi-start that stops once the best cost has been found twice
    and explains the data, without a blanket 64-start default.
 
@@ -52,8 +56,9 @@ HALTON = 512
 SCAN_ROWS, PEAK_ROWS = 1024, 256
 #: basins tried before escalating (the best and the best competitive other one), and further starts after
 FIRST, MORE = 2, 6
-#: space-filling starts at most after the :data:`MORE` candidates, while the data stay unexplained
-FILL = 12
+#: space-filling starts at most after the :data:`MORE` candidates, while the data stay unexplained, and while
+#: fewer than PATIENCE of them in a row have failed to lower the best cost
+FILL, PATIENCE = 12, 3
 #: candidates closer than this in the unit box count as the same basin
 MIN_DISTANCE = 0.12
 #: a second local minimum of the scan gets a start of its own when its cost is within this factor of the best
@@ -336,6 +341,12 @@ def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CH
     return chi2 > dof + sigmas * math.sqrt(2.0 * dof)
 
 
+def _lowest(costs) -> float:
+    """The lowest finite cost (inf where none is finite)."""
+    c = np.asarray(costs, float)
+    return float(np.min(np.where(np.isfinite(c), c, np.inf)))
+
+
 def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=None) -> tuple[np.ndarray, list]:
     """The start solved first: the best candidate, with the user's extra starts.  Returns (starts, [0])."""
     starts = cands[:1]
@@ -400,12 +411,18 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         # (the sigmas still say unexplained) or too few are distinct
         fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
         pool = np.concatenate([cands[more], fill])
+        stale = 0  # space-filling starts in a row that did not lower the best cost
         for j, x0 in enumerate(pool):
-            if j >= MORE and not _unexplained(spec, samples, float(np.nanmin(np.asarray(costs, float)))) and \
-                    np.isfinite(np.nanmin(np.asarray(costs, float))) and settled():
-                break  # the space-filling starts are for data still unexplained, or nothing finite or settled
+            b = _lowest(costs)
+            if j >= MORE and np.isfinite(b) and settled() and \
+                    (not _unexplained(spec, samples, b) or stale >= PATIENCE):
+                # the space-filling starts are for data still unexplained (or nothing finite or settled), and
+                # stop after PATIENCE in a row found nothing lower: a model that cannot fit the data (real data
+                # and a model that differs) is not searched on for a false minimum that is not there
+                break
             run(x0)
             c = np.asarray(costs)
+            stale = stale + 1 if j >= MORE and not _lowest(costs) < b * (1.0 - SAME) else 0
             b = float(c.min())
             if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
                     not _unexplained(spec, samples, b) and settled():
