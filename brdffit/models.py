@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -521,32 +521,26 @@ def sum_of(*lobes: Model) -> Model:
     )
 
 
+def _per_lobe(p: Mapping, src: Sequence[str], dst: Sequence[str], maps) -> list[dict]:
+    """Each lobe's part of ``p`` (keys ``src.name``) mapped by its function (None: kept as it is) and renamed
+    to ``dst.name``; the lobes' lists combined index by index, the shorter ones cycled."""
+    per_lobe = []
+    for f, s, d in zip(maps, src, dst):
+        mine = {k[len(s) + 1:]: v for k, v in p.items() if k.startswith(s + ".")}
+        per_lobe.append([{f"{d}.{k}": v for k, v in q.items()} for q in (f(mine) if f else [mine])])
+    k = max(len(c) for c in per_lobe)
+    return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
+
+
 def _sum_surrogate(lobes, names) -> Surrogate:
     """A sum's surrogate: the sum of its lobes' surrogates (a lobe without one stands for itself)."""
     subs = [m.surrogate.model if m.surrogate else m for m in lobes]
     sur = get_model("+".join(m.name for m in subs))
     sub_names = [n for n, _ in _lobe_names(subs)]
-
-    def starts(p):
-        per_lobe = []
-        for m, n, sn in zip(lobes, names, sub_names):
-            mine = {k[len(sn) + 1:]: v for k, v in p.items() if k.startswith(sn + ".")}
-            per_lobe.append([{f"{n}.{k}": v for k, v in d.items()}
-                             for d in (m.surrogate.starts(mine) if m.surrogate else [mine])])
-        k = max(len(c) for c in per_lobe)
-        return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
-
-    def restarts(p):
-        per_lobe = []
-        for m, n in zip(lobes, names):
-            mine = {k[len(n) + 1:]: v for k, v in p.items() if k.startswith(n + ".")}
-            again = m.surrogate.restarts if m.surrogate else None
-            per_lobe.append([{f"{n}.{k}": v for k, v in d.items()} for d in (again(mine) if again else [mine])])
-        k = max(len(c) for c in per_lobe)
-        return [{kv: v for c in per_lobe for kv, v in c[i % len(c)].items()} for i in range(k)]
-
-    has_restarts = any(m.surrogate and m.surrogate.restarts for m in lobes)
-    return Surrogate(sur, starts, restarts if has_restarts else None)
+    starts = [m.surrogate.starts if m.surrogate else None for m in lobes]
+    again = [m.surrogate.restarts if m.surrogate else None for m in lobes]
+    return Surrogate(sur, lambda p: _per_lobe(p, sub_names, names, starts),
+                     (lambda p: _per_lobe(p, names, names, again)) if any(again) else None)
 
 
 def _lobe_names(lobes):

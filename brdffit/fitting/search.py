@@ -265,9 +265,10 @@ def restart(spec: Spec, d_host: dict, x: np.ndarray) -> np.ndarray | None:
     if again is None:
         return None
     both = np.concatenate([x[None], _flat_starts(spec, again(spec.layout.unflatten(x)))])
-    per = _costs(spec, both, scan_rows(d_host))
+    rows = scan_rows(d_host)
+    per = _costs(spec, both, rows)
     mixed = rank_surrogate(spec, both, per)[0][0]  # each channel: its own solution or a better conductor
-    mixed_cost = _costs(spec, np.concatenate([mixed[None], both[1:]]), scan_rows(d_host))[0].sum()
+    mixed_cost = _costs(spec, np.concatenate([mixed[None], both[1:]]), rows)[0].sum()
     return mixed if mixed_cost < per[0].sum() * (1.0 - SAME) else None
 
 
@@ -341,12 +342,6 @@ def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CH
     return chi2 > dof + sigmas * math.sqrt(2.0 * dof)
 
 
-def _lowest(costs) -> float:
-    """The lowest finite cost (inf where none is finite)."""
-    c = np.asarray(costs, float)
-    return float(np.min(np.where(np.isfinite(c), c, np.inf)))
-
-
 def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=None) -> tuple[np.ndarray, list]:
     """The start solved first: the best candidate, with the user's extra starts.  Returns (starts, [0])."""
     starts = cands[:1]
@@ -383,6 +378,9 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         steps.append(s2[0])
         results.append(r2[0])
 
+    def settled() -> bool:  # the best start ended with a convergence test passed
+        return bool(RESULTS(int(results[int(np.argmin(costs))])).converged)
+
     for _ in range(RESTARTS):  # a conductor's other conductors of the same f0 at the solved lobe
         x0 = restart(spec, d_host, xs[int(np.argmin(costs))])
         if x0 is None:
@@ -399,8 +397,6 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         run(cands[second[0]])
         tried.append(second[0])
         second_won = costs[-1] < before * (1.0 - SAME)
-    def settled() -> bool:  # the best start ended with a convergence test passed
-        return bool(RESULTS(int(results[int(np.argmin(costs))])).converged)
 
     best = float(min(costs))
     escalated = False
@@ -412,8 +408,8 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
         pool = np.concatenate([cands[more], fill])
         stale = 0  # space-filling starts in a row that did not lower the best cost
-        for j, x0 in enumerate(pool):
-            b = _lowest(costs)
+        for j, x0 in enumerate(pool):  # every cost is finite or inf (_solve): min() is the best
+            b = min(costs)
             if j >= MORE and np.isfinite(b) and settled() and \
                     (not _unexplained(spec, samples, b) or stale >= PATIENCE):
                 # the space-filling starts are for data still unexplained (or nothing finite or settled), and
@@ -421,8 +417,8 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
                 # and a model that differs) is not searched on for a false minimum that is not there
                 break
             run(x0)
+            stale = stale + 1 if j >= MORE and not costs[-1] < b * (1.0 - SAME) else 0
             c = np.asarray(costs)
-            stale = stale + 1 if j >= MORE and not _lowest(costs) < b * (1.0 - SAME) else 0
             b = float(c.min())
             if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
                     not _unexplained(spec, samples, b) and settled():
