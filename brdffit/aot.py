@@ -67,7 +67,8 @@ def runtime_key() -> str:
 def signature(args) -> tuple:
     """The argument signature an executable is specialised on (hashable, cheap)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    return tree, tuple((getattr(a, "shape", ()), str(getattr(a, "dtype", type(a).__name__)),
+    # dtype objects, not their names: str(dtype) was most of this function's time, on every call of a fit
+    return tree, tuple((getattr(a, "shape", ()), a.dtype if hasattr(a, "dtype") else type(a).__name__,
                         bool(getattr(a, "weak_type", False))) for a in leaves)
 
 

@@ -101,7 +101,7 @@ def test_fit_result_maps_the_solver_status_for_every_backend():
 def test_solver_state_is_named():
     from brdffit.fitting.lm import LMState
 
-    assert LMState._fields == ("x", "r", "jac", "aux", "lam", "nu", "result", "step")
+    assert LMState._fields == ("x", "cost", "g", "a", "aux", "lam", "nu", "result", "step")
 
 
 def _import_graph():

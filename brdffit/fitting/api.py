@@ -12,6 +12,7 @@ import math
 import time
 from typing import Mapping, Sequence
 
+import jax
 import numpy as np
 
 from ..errors import OptionError
@@ -170,13 +171,15 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
     method = method_for(spec, optimizer)
     t0 = time.perf_counter()
-    d = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)  # host arrays, fed as they are
-    d_host = d
+    d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
+    # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a call
+    # for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
+    d = jax.device_put(d_host)
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
     has_sigma = np.asarray(samples.sigma is not None)
     summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
     if x0 is None and search_mode == "auto" and method in METHODS:
-        prepare_search(spec, d, 0 if extra is None else len(extra), method, max_steps)
+        prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps)
         out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
     else:
         if x0 is None and search_mode == "auto":  # a backend: from the search's best candidate

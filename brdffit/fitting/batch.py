@@ -45,37 +45,38 @@ def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     return np.where(np.isfinite(c), c, np.inf)
 
 
-def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sharding):
+def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device=None):
     """Per set: (candidates, unit coordinates, local-minimum mask), as :func:`.search.candidates` gives them."""
     if spec.model.surrogate is not None:
-        bests = batch_search(S.surrogate_spec(spec), sets, datas, stacked, seed, max_steps, sharding=sharding)
+        bests = batch_search(S.surrogate_spec(spec), sets, datas, stacked, seed, max_steps, sharding=sharding,
+                             on_device=on_device)
         cands = np.stack([S.surrogate_starts(spec, b.x) for b in bests])
         per = _costs(spec, cands, rows)
         return [S.rank_surrogate(spec, c, p) for c, p in zip(cands, per)]
     w = S.wls_spec(spec)
     if w is not None:
-        bests = batch_search(w, sets, datas, stacked, seed, max_steps, sharding=sharding)
+        bests = batch_search(w, sets, datas, stacked, seed, max_steps, sharding=sharding, on_device=on_device)
         return [(b.x[None], to_unit(spec.layout, b.x)[None], np.ones(1, bool)) for b in bests]
-    bases = [S.grid_base(spec, {k: v[i] for k, v in rows.items()}, seed) for i in range(len(sets))]
-    if bases[0][2].size == 0:
-        return [(c, u, np.ones(1, bool)) for c, u, _ in bases]
-    cands = np.stack([b[0] for b in bases])
+    cands, unit, idx = S.grid_base(spec, rows, seed)
+    if idx.size == 0:
+        return [(c, unit, np.ones(1, bool)) for c in cands]
     total = _costs(spec, cands, rows).sum(axis=-1)
-    return [S.rank_grid(b[0], b[1], t, spec, b[2]) for b, t in zip(bases, total)]
+    return [S.rank_grid(c, unit, t, spec, idx) for c, t in zip(cands, total)]
 
 
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
-                 sharding=None) -> list[S.Outcome]:
+                 sharding=None, on_device=None) -> list[S.Outcome]:
     """:func:`.search.search` for every set of a chunk (``datas``: the sets' host data, ``stacked``: the same
-    stacked along a leading axis)."""
-    rows = _stack([S.scan_rows(d) for d in datas])
-    ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding)
+    stacked along a leading axis, ``on_device``: ``stacked`` already on the device, so that the solves do not copy
+    it again)."""
+    rows = S.scan_rows(stacked)
+    ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device)
     firsts = [S.first_starts(c, u, m, extra) for c, u, m in ranked]
     width = max(len(st) for st, _ in firsts)
     # pad each set's starts to the widest with copies of its first start: a copy reaches the same optimum in
     # the same steps, and is left out of the outcome below
     starts = np.stack([np.concatenate([st, np.repeat(st[:1], width - len(st), axis=0)]) for st, _ in firsts])
-    args = (starts, stacked)
+    args = (starts, stacked if on_device is None else on_device)
     if sharding is not None:  # XLA partitions a vmapped solve over the devices
         solve = solve_fn(spec, S._method(spec, method), max_steps, batched=True, continuation=False).fn
         sol = solve(*jax.device_put(args, sharding))
@@ -129,7 +130,9 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     bar = tqdm(total=len(sets), desc=f"fitting {model.name}", unit="set", disable=not progress)
     for (c, n_pad), idx in groups.items():
         spec = Spec(model, c, loss)
-        size = max(n_dev, ((chunk if fixed_chunk else min(chunk, len(idx))) + n_dev - 1) // n_dev * n_dev)
+        # equal chunks of at most ``chunk`` sets (100 sets: two of 50, not 64 and a padded 64)
+        want = chunk if fixed_chunk else -(-len(idx) // -(-len(idx) // chunk))
+        size = max(n_dev, (want + n_dev - 1) // n_dev * n_dev)
         check_memory(spec, n_pad, S.FIRST + starts - 1, size, max_memory)
         extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
         for begin in range(0, len(idx), size):
@@ -139,11 +142,12 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
             datas = [prepare_data(s, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale) for s in group]
             stacked = _stack(datas)
-            outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding)
+            dev = jax.device_put(stacked) if sharding is None else None  # once for the solves and the summary
+            outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev)
             has_sigma = np.array([s.sigma is not None for s in group])
             xs = np.stack([o.x for o in outs])
             summarize = _batched(summary_fn, spec, "summary")
-            summ = summarize(xs, stacked, has_sigma) if sharding is None else summarize.fn(
+            summ = summarize(xs, dev, has_sigma) if sharding is None else summarize.fn(
                 *jax.device_put((xs, stacked, has_sigma), sharding))
             summ = {k: np.asarray(v) for k, v in summ.items()}
             per = (time.perf_counter() - t0) / len(part)

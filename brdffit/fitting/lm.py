@@ -34,11 +34,12 @@ STATIONARY = 1e-5
 
 
 class LMState(NamedTuple):
-    """The solver's state between steps."""
+    """The solver's state between steps: the normal equations at x, not the residuals and the Jacobian."""
 
     x: jnp.ndarray  #: current parameters (P,)
-    r: jnp.ndarray  #: residuals at x (M,)
-    jac: jnp.ndarray  #: Jacobian at x (M, P)
+    cost: jnp.ndarray  #: 1/2 r.r at x
+    g: jnp.ndarray  #: gradient J'r at x (P,)
+    a: jnp.ndarray  #: normal matrix J'J at x (P, P)
     aux: object  #: what the residual function returns beside the residuals, at x
     lam: jnp.ndarray  #: damping, relative to diag(J'J) (Marquardt 1963)
     nu: jnp.ndarray  #: growth factor of the damping after a rejected step
@@ -47,21 +48,20 @@ class LMState(NamedTuple):
 
 
 def _evaluate(fun, x, args):
-    """Residuals, Jacobian (one batched forward-mode pass) and aux at x; ``fun`` returns (r, aux)."""
-    def both(z):
-        r, aux = fun(z, *args)
-        return r, (r, aux)
+    """Cost, gradient, normal matrix and aux at x; ``fun`` returns (r, aux).
 
-    jac, (r, aux) = jax.jacfwd(both, has_aux=True)(x)
-    return r, jac, aux
+    The Jacobian comes from one batched forward-mode pass (P tangents), and every sum over
+    the residuals from one matrix product [r J]'[r J]: on the CPU each
+    reduction over 30,000 residuals costs about as much as a product (measured
+    0.07-0.1 ms), and the loop carries P x P numbers instead of M x P.
+    """
+    def along(t):  # the tangents on the leading axis: the Jacobian comes out as P rows of M, no transpose
+        return jax.jvp(lambda z: fun(z, *args), (x,), (t,))
 
-
-def _free_system(s: LMState, lower, upper):
-    """Gradient, normal matrix and the mask of variables not held at a bound by the gradient."""
-    g = s.jac.T @ s.r
-    a = s.jac.T @ s.jac
-    frozen = ((s.x <= lower) & (g > 0)) | ((s.x >= upper) & (g < 0))
-    return g, a, ~frozen
+    (r, aux), (jac_t, _) = jax.vmap(along, out_axes=((None, None), 0))(jnp.eye(x.shape[0], dtype=x.dtype))
+    z = jnp.concatenate([r[None], jac_t], axis=0)  # (1 + P, M)
+    zz = z @ z.T
+    return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
 
 
 def _solve(a, g, free, lam):
@@ -94,19 +94,19 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
     f = fun if has_aux else (lambda x, *a: (fun(x, *a), ()))
     x0 = jnp.clip(x0, lower, upper)
     shapes = jax.eval_shape(lambda z: f(z, *args), x0)
-    m = shapes[0].shape[0]
 
     def body(s: LMState) -> LMState:
         first = s.step == 0
-        cost = jnp.where(first, jnp.inf, 0.5 * s.r @ s.r)
-        g, a, free = _free_system(s, lower, upper)
-        step = jnp.where(first, 0.0, _solve(a, g, free, s.lam))
+        cost = jnp.where(first, jnp.inf, s.cost)
+        # variables held at a bound by a gradient pointing outward are frozen for this step
+        free = ~(((s.x <= lower) & (s.g > 0)) | ((s.x >= upper) & (s.g < 0)))
+        step = jnp.where(first, 0.0, _solve(s.a, s.g, free, s.lam))
         x_new = jnp.clip(s.x + step, lower, upper)
         step = x_new - s.x
-        r_new, jac_new, aux_new = _evaluate(f, x_new, args)
-        cost_new = 0.5 * r_new @ r_new
-        cost_new = jnp.where(jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(jac_new)), cost_new, jnp.inf)
-        predicted = -(g @ step) - 0.5 * step @ (a @ step)
+        cost_new, g_new, a_new, aux_new = _evaluate(f, x_new, args)
+        cost_new = jnp.where(jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(g_new)) & jnp.all(jnp.isfinite(a_new)),
+                             cost_new, jnp.inf)
+        predicted = -(s.g @ step) - 0.5 * step @ (s.a @ step)
         rho = (cost - cost_new) / jnp.maximum(predicted, 1e-300)
         accept = first | (cost_new < cost)
         # Nielsen's damping update
@@ -114,18 +114,18 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
                                                  s.lam * s.nu))
         nu = jnp.where(accept, 2.0, s.nu * 2.0)
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        x, r, jac = pick(x_new, s.x), pick(r_new, s.r), pick(jac_new, s.jac)
+        x, c, g, a = pick(x_new, s.x), pick(cost_new, s.cost), pick(g_new, s.g), pick(a_new, s.a)
         aux = jax.tree_util.tree_map(pick, aux_new, s.aux)
-        g_free = jnp.where(free, jnp.abs(jac.T @ r), 0.0)
+        g_free = jnp.where(free, jnp.abs(g), 0.0)
         small_f = ~first & accept & (cost - cost_new <= ftol * cost)
         small_x = ~first & accept & (jnp.linalg.norm(step) <= xtol * (jnp.linalg.norm(x) + xtol))
-        small_g = jnp.max(g_free, initial=0.0) <= gtol * jnp.maximum(1.0, 0.5 * r @ r)
+        small_g = jnp.max(g_free, initial=0.0) <= gtol * jnp.maximum(1.0, c)
         stalled = lam > LAMBDA_MAX
         # a stall at a stationary point is convergence: the residual is orthogonal to the free columns
         # (columns the data hardly depend on are left out: their cosine is rounding noise)
-        col = jnp.sqrt(jnp.sum(jac * jac, axis=0))
+        col = jnp.sqrt(jnp.maximum(jnp.diagonal(a), 0.0))
         informative = col > 1e-8 * jnp.max(col, initial=0.0)
-        cosine = jnp.where(informative, g_free / jnp.maximum(col * jnp.sqrt(r @ r), 1e-300), 0.0)
+        cosine = jnp.where(informative, g_free / jnp.maximum(col * jnp.sqrt(2.0 * c), 1e-300), 0.0)
         stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
         n = s.step + 1
         result = jnp.select(
@@ -133,12 +133,13 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
              n >= max_steps + 1],
             [RESULTS.NONFINITE, RESULTS.GTOL, RESULTS.FTOL, RESULTS.XTOL, RESULTS.PRECISION, RESULTS.STALLED,
              RESULTS.MAX_STEPS], RESULTS.RUNNING)
-        return LMState(x, r, jac, aux, lam, nu, result, n)
+        return LMState(x, c, g, a, aux, lam, nu, result, n)
 
     zeros = lambda sd: jnp.zeros(sd.shape, sd.dtype)  # noqa: E731
-    init = LMState(x0, jnp.zeros(m, x0.dtype), jnp.zeros((m, x0.shape[0]), x0.dtype),
+    p = x0.shape[0]
+    init = LMState(x0, jnp.zeros((), x0.dtype), jnp.zeros(p, x0.dtype), jnp.zeros((p, p), x0.dtype),
                    jax.tree_util.tree_map(zeros, shapes[1]), jnp.asarray(1e-3, x0.dtype),
                    jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0))
     end = jax.lax.while_loop(lambda s: s.result == RESULTS.RUNNING, body, init)
-    sol = Solution(end.x, 0.5 * end.r @ end.r, jnp.maximum(end.step - 1, 0), end.result)
+    sol = Solution(end.x, end.cost, jnp.maximum(end.step - 1, 0), end.result)
     return (sol, end.aux) if has_aux else sol

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import numpy as np
 
 from ..samples import SampleSet
@@ -88,19 +89,37 @@ class Outcome:
 def scan_rows(d: dict) -> dict:
     """At most SCAN_ROWS rows of the (host) data: the brightest ones and a stride through the rest.
 
-    The shape is fixed (SCAN_ROWS) whenever the data have more rows, so that the scan compiles once.
+    The shape is fixed (SCAN_ROWS) whenever the data have more rows, so that the scan compiles once.  Data
+    stacked along a leading axis (a batch's chunk: ``y`` of shape (B, N, C)) give every set its own rows, the
+    same as one call per set would.
     """
-    n = d["y"].shape[0]
+    y, m = np.asarray(d["y"]), np.asarray(d["m"])
+    batched = y.ndim == 3
+    n = y.shape[-2]
     if n <= SCAN_ROWS:
         return d
-    bright = np.max(np.where(d["m"] > 0, d["y"], -np.inf), axis=1)
-    peak = np.argpartition(-bright, PEAK_ROWS)[:PEAK_ROWS]
-    rest = np.ones(n, bool)
-    rest[peak] = False
-    rest = np.flatnonzero(rest)
-    rest = rest[np.linspace(0, len(rest) - 1, SCAN_ROWS - PEAK_ROWS).astype(int)]
-    rows = np.sort(np.concatenate([peak, rest]))
-    return {k: (np.asarray(v)[rows] if np.ndim(v) else v) for k, v in d.items()}
+    if not batched:
+        y, m = y[None], m[None]
+    bright = np.max(np.where(m > 0, y, -np.inf), axis=2)  # (B, N)
+    peak = np.argpartition(-bright, PEAK_ROWS, axis=1)[:, :PEAK_ROWS]
+    rest = np.ones(bright.shape, bool)
+    np.put_along_axis(rest, peak, False, axis=1)
+    rest = np.nonzero(rest)[1].reshape(len(bright), n - PEAK_ROWS)
+    rest = rest[:, np.linspace(0, n - PEAK_ROWS - 1, SCAN_ROWS - PEAK_ROWS).astype(int)]
+    rows = np.sort(np.concatenate([peak, rest], axis=1), axis=1)
+    if not batched:
+        return {k: (np.asarray(v)[rows[0]] if np.ndim(v) else v) for k, v in d.items()}
+    return {k: (np.take_along_axis(np.asarray(v), rows.reshape(rows.shape + (1,) * (np.ndim(v) - 2)), axis=1)
+                if np.ndim(v) >= 2 else v) for k, v in d.items()}
+
+
+def _row_shapes(d: dict) -> dict:
+    """The shapes :func:`scan_rows` gives (what :meth:`~brdffit.aot.cached.prepare` needs), without choosing rows."""
+    n = np.shape(d["y"])[0]
+    if n <= SCAN_ROWS:
+        return d
+    return {k: (jax.ShapeDtypeStruct((SCAN_ROWS,) + np.shape(v)[1:], np.asarray(v).dtype) if np.ndim(v) else v)
+            for k, v in d.items()}
 
 
 def _local_minima(costs: np.ndarray, dims: int) -> np.ndarray:
@@ -153,7 +172,7 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
     A first fit then compiles its three to five functions two at a time instead of one after another.
     """
     p = spec.layout.size
-    rows = scan_rows(d_host)
+    rows = _row_shapes(d_host)
     if spec.model.surrogate is not None:
         sur = Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
         prepare(sur, d_host, max_steps=max_steps)
@@ -174,20 +193,26 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
 
 
 def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The grid's candidates (before the scan) and their unit coordinates over the shape parameters."""
+    """The grid's candidates (before the scan) and their unit coordinates over the shape parameters.
+
+    With ``rows`` stacked (a batch's chunk) the candidates are (B, K, P): the grid is the same for every
+    set, only the diffuse floor of the other entries is each set's own.
+    """
     layout = spec.layout
-    x = diffuse_floor(spec, rows, layout.default.copy())
+    stacked = np.ndim(rows["y"]) == 3
+    each = [{k: v[i] for k, v in rows.items()} for i in range(len(rows["y"]))] if stacked else [rows]
+    x = np.stack([diffuse_floor(spec, r, layout.default.copy()) for r in each])  # (B, P)
     sp = split(spec)
     idx = np.array([i for i in sp.theta_idx] if can_project(spec) else
                    [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
     if idx.size == 0:
-        return x[None], np.zeros((1, 0)), idx
+        return (x[:, None] if stacked else x[:1]), np.zeros((1, 0)), idx
     u = _grid(len(idx), seed)
-    unit = np.tile(to_unit(layout, x), (len(u), 1))
+    unit = np.tile(to_unit(layout, x[0]), (len(u), 1))
     unit[:, idx] = u
-    cands = np.repeat(x[None], len(u), axis=0)
-    cands[:, idx] = from_unit(layout, unit)[:, idx]
-    return cands, unit[:, idx], idx
+    cands = np.repeat(x[:, None], len(u), axis=1)
+    cands[:, :, idx] = from_unit(layout, unit)[:, idx]
+    return (cands if stacked else cands[0]), unit[:, idx], idx
 
 
 def _refine(spec: Spec, cands: np.ndarray, unit: np.ndarray, total: np.ndarray, idx: np.ndarray,

@@ -46,6 +46,7 @@ def _varpro_solve(spec: Spec, max_steps: int):
             return Solution(varpro.assemble(spec, jnp.zeros(0), cols), 0.5 * r @ r, jnp.asarray(1),
                             jnp.asarray(RESULTS.SUCCESSFUL))
         # the colours come out of the loop beside the shape parameters (the loop's aux): no projection after it
+        d = varpro.with_columns(d)  # the data's side of the normal equations: once, not at every step
         sol, cols = levenberg_marquardt(lambda t, d: varpro.residuals_and_colours(spec, t, d), x0[idx], lo, hi,
                                         (d,), max_steps=max_steps, has_aux=True)
         return sol._replace(x=varpro.assemble(spec, sol.x, jax.lax.stop_gradient(cols)))

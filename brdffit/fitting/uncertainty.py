@@ -41,10 +41,13 @@ def summary(spec: Spec, x, d, has_sigma):
     f = predict(spec, x, d)
     r = residuals_from_prediction(spec, f, d).ravel()
     jac = jax.jacfwd(lambda z: residuals(spec, z, d))(x)
-    jtj = jac.T @ jac
-    rss = r @ r
     m = d["m"]
-    n_used = jnp.sum(m)
+    err = jnp.where(m > 0, f - d["y"], 0.0)
+    # every sum over the residuals from one product (each separate reduction costs about as much, lm.py)
+    z = jnp.concatenate([jac, r[:, None], err.reshape(-1, 1), m.reshape(-1, 1)], axis=1)
+    zz = z.T @ z
+    p = len(x)
+    jtj, rss, n_used = zz[:p, :p], zz[p, p], zz[p + 2, p + 2]  # m is 0 or 1: m.m = sum m
     span = hi - lo
     at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
     free = ~at_bound
@@ -59,8 +62,7 @@ def summary(spec: Spec, x, d, has_sigma):
     cov = jnp.where(both, s2 * inv, jnp.nan)
     col = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 0.0))
     col_ok = col > 1e-9 * jnp.maximum(jnp.max(col), 1e-300)
-    err = jnp.where(m > 0, f - d["y"], 0.0)
-    rmse = jnp.sqrt(jnp.sum(err * err) / jnp.maximum(n_used, 1.0))
+    rmse = jnp.sqrt(zz[p + 1, p + 1] / jnp.maximum(n_used, 1.0))
     return {"rss": rss, "n_used": n_used, "rmse": rmse, "cov": cov, "at_bound": at_bound, "col_ok": col_ok,
             "normal": normal}
 

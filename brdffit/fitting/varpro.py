@@ -64,20 +64,15 @@ def colour_bounds(spec: Spec) -> tuple[np.ndarray, np.ndarray]:
     return (np.array([spec.model.spec(n).lower for n in names]), np.array([spec.model.spec(n).upper for n in names]))
 
 
-def _basis(spec: Spec, theta, d):
-    """B0 and B with f = B0 + B c: shapes (N,), (N, K) when the basis is shared by all channels,
-    else (N, C), (N, C, K)."""
-    vals = _unit_values(spec, theta, d)  # (K+1, N) or (K+1, N, C)
-    return vals[0], jnp.moveaxis(vals[1:] - vals[0], 0, -1)
-
-
-def _unit_values(spec: Spec, theta, d):
-    """The model at theta with the projected parameters at 0, then its derivative in each of them: the
-    offset B0 and the basis B of f = B0 + B c, stacked (K+1, N[, C]).
+def offset_and_basis(spec: Spec, theta, d):
+    """The model at theta with the projected parameters at 0, and its derivative in each of them: the
+    offset B0 (N[, C]) and the basis rows B (K, N[, C]) of f = B0 + sum_k c_k B_k.
 
     f is affine in the projected parameters, so the basis is the forward derivative
     at 0: one evaluation carrying K tangents (the lobe's shape, D G, is computed once
     and shared), where K + 1 evaluations at unit vectors measured about twice the work.
+    The tangents are mapped on the leading axis, so the rows come out as rows (no
+    transpose of an N x K Jacobian).
     """
     sp = split(spec)
     layout, c = spec.layout, spec.n_channels
@@ -91,11 +86,10 @@ def _unit_values(spec: Spec, theta, d):
         p = dict(base)
         for j, name in enumerate(sp.affine):
             p[name] = jnp.broadcast_to(cvec[j], (c,)) if sp.channel_theta else cvec[j]
-        v = spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
-        return v, v
+        return spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
 
-    jac, b0 = jax.jacfwd(f, has_aux=True)(jnp.zeros(k, theta.dtype))  # (N[, C], K), (N[, C])
-    return jnp.concatenate([b0[None], b0[None] + jnp.moveaxis(jac, -1, 0)])
+    zero = jnp.zeros(k, theta.dtype)
+    return jax.vmap(lambda t: jax.jvp(f, (zero,), (t,)), out_axes=(None, 0))(jnp.eye(k, dtype=theta.dtype))
 
 
 def patterns(k: int) -> np.ndarray:
@@ -128,72 +122,86 @@ def box_lstsq(gram, rhs, const, lo, hi, pats):
     return cs[jnp.argmin(costs)]
 
 
+def with_columns(d: dict) -> dict:
+    """The data with ``gcols`` (N, 3C) = [w^2, w^2 y, w^2 y^2] added: the data's side of every sum of the
+    normal equations, computed once per solve or scan instead of at every trial."""
+    if "gcols" in d:
+        return d
+    w2 = d["w"] ** 2
+    wy = w2 * d["y"]
+    return {**d, "gcols": jnp.concatenate([w2, wy, wy * d["y"]], axis=1)}
+
+
 def _gram(bt, b0, d):
     """Normal equations of the shared-basis projection: G (C, K, K), rhs (C, K), const (C,).
 
-    ``bt`` (K, N) are the basis rows, ``b0`` (N,) the offset; every sum over
-    samples is a matrix product (rows, N) @ (N, C), which XLA runs as one GEMM
-    (also under vmap and jacfwd), where forming (N, K, K) first measured 3x slower.
+    ``bt`` (K, N) are the basis rows, ``b0`` (N,) the offset.  Every sum over
+    samples comes out of one matrix product: the rows [B_a B_b, B_a, B_a B0,
+    B0^2, B0, 1] (N wide) times the data's columns [w^2, w^2 y, w^2 y^2] (N, 3C).
+    On the CPU each separate reduction over N measured about as long as that
+    whole product (0.07-0.1 ms at N = 10,240), and six of them made the
+    projection cost twice the model.
     """
     k = bt.shape[0]
-    w2, y = d["w"] ** 2, d["y"]
-    wy = w2 * y
+    c = d["y"].shape[1]
+    cols = with_columns(d)["gcols"]
     pairs = [(a, b) for a in range(k) for b in range(a, k)]
-    gq = jnp.stack([bt[a] * bt[b] for a, b in pairs]) @ w2  # (pairs, C)
+    rows = jnp.concatenate([jnp.stack([bt[a] * bt[b] for a, b in pairs]), bt, bt * b0, (b0 * b0)[None], b0[None],
+                            jnp.ones_like(b0)[None]])
+    prod = rows @ cols  # (pairs + 2K + 3, 3C)
+    q = len(pairs)
+    gq = prod[:q, :c]  # sum w2 B_a B_b
     gram = jnp.stack([jnp.stack([gq[pairs.index((min(a, b), max(a, b)))] for b in range(k)], 0)
                       for a in range(k)], 0)  # (K, K, C)
-    rhs = bt @ wy - (bt * b0) @ w2  # (K, C)
-    const = jnp.sum(wy * y, axis=0) - 2.0 * (b0 @ wy) + (b0 * b0) @ w2  # (C,)
+    rhs = prod[q:q + k, c:2 * c] - prod[q + k:q + 2 * k, :c]  # B'W(y - B0): (K, C)
+    const = prod[q + 2 * k + 2, 2 * c:] - 2.0 * prod[q + 2 * k + 1, c:2 * c] + prod[q + 2 * k, :c]  # |y - B0|^2_W
     return jnp.moveaxis(gram, -1, 0), rhs.T, const
 
 
 def project(spec: Spec, theta, d):
     """Optimal projected parameters (K, C) at theta, and the prediction f (N, C) they give."""
     lo, hi = (jnp.asarray(a) for a in colour_bounds(spec))
-    vals = _unit_values(spec, theta, d)
-    k = vals.shape[0] - 1
+    b0, bt = offset_and_basis(spec, theta, d)
+    k = bt.shape[0]
     pats = jnp.asarray(patterns(k))
-    if vals.ndim == 2:  # one basis for every channel
-        b0, bt = vals[0], vals[1:] - vals[0]
+    if b0.ndim == 1:  # one basis for every channel
         gram, rhs, const = _gram(bt, b0, d)
         cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
-        return cols.T, b0[:, None] + bt.T @ cols.T
-    b0, b = vals[0], jnp.moveaxis(vals[1:] - vals[0], 0, -1)  # (N, C), (N, C, K)
+        # K products summed elementwise (they fuse with the residual), not an (N, K) x (K, C) matrix product
+        return cols.T, b0[:, None] + sum(bt[j][:, None] * cols[None, :, j] for j in range(k))
     w2 = d["w"] ** 2
     t = d["y"] - b0
-    gram = jnp.einsum("nck,ncl->ckl", b * w2[..., None], b)
-    rhs = jnp.einsum("nck,nc->ck", b, w2 * t)
+    gram = jnp.einsum("knc,lnc->ckl", bt * w2[None], bt)
+    rhs = jnp.einsum("knc,nc->ck", bt, w2 * t)
     const = jnp.sum(w2 * t * t, axis=0)
     cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
-    return cols.T, b0 + jnp.einsum("nck,ck->nc", b, cols)
+    return cols.T, b0 + sum(bt[j] * cols[None, :, j] for j in range(k))
 
 
-def scan_costs(spec: Spec, thetas, d, chunk: int = 64):
+def scan_costs(spec: Spec, thetas, d):
     """Costs 1/2 r.r per channel (B, C) at many thetas (B, P_theta), projected parameters at their optimum.
 
     The same numbers as :func:`residuals` at each theta, computed in the Gram form
-    c'Gc - 2 b'c + const, with every sum over samples a matrix product
-    (candidates x unit values, N) @ (N, C), in chunks of ``chunk`` candidates that
-    stay in cache: measured 6x faster than the residuals of each candidate on
-    400 candidates x 1,024 rows.  For a basis shared by all channels (no
-    per-channel theta); :func:`residuals` serves the others.
+    c'Gc - 2 b'c + const (every sum over samples one matrix product, :func:`_gram`),
+    one candidate after another (``lax.map``): measured on 48 candidates x 1,024
+    rows, 0.9 ms one at a time against 1.7 ms for blocks of 64 vmapped candidates,
+    and in a batch of 64 sets 0.8 ms against 2.1 ms per set (one candidate's rows
+    stay in cache; a vmapped block turns every small op into a batched one).
+    For a basis shared by all channels (no per-channel theta); :func:`residuals`
+    serves the others.
     """
     lo, hi = (jnp.asarray(a) for a in colour_bounds(spec))
     pats = jnp.asarray(patterns(len(split(spec).affine)))
+    d = with_columns(d)
 
     def one(t):
-        vals = _unit_values(spec, t, d)
-        gram, rhs, const = _gram(vals[1:] - vals[0], vals[0], d)
+        b0, bt = offset_and_basis(spec, t, d)
+        gram, rhs, const = _gram(bt, b0, d)
         cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
         cost = jnp.einsum("ck,ckl,cl->c", cols, gram, cols) - 2.0 * jnp.sum(rhs * cols, -1) + const
         return 0.5 * jnp.maximum(cost, 0.0)
 
-    block = jax.vmap(one)
-    n_cand = thetas.shape[0]
-    n_blocks = -(-n_cand // chunk)
-    padded = jnp.concatenate([thetas, jnp.repeat(thetas[-1:], n_blocks * chunk - n_cand, axis=0)])
-    out = jax.lax.map(block, padded.reshape(n_blocks, chunk, -1))
-    return out.reshape(n_blocks * chunk, -1)[:n_cand]
+    return jax.lax.map(one, thetas)
 
 
 def assemble(spec: Spec, theta, cols):
