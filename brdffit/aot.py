@@ -101,16 +101,22 @@ class cached:
     """
 
     def __init__(self, name: str, fn, enabled: bool = True):
+        import threading
+
         self.name, self.fn = name, fn
         self.enabled = enabled
         self._calls: dict = {}
+        self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
 
     def __call__(self, *args):
         sig = signature(args)
         call = self._calls.get(sig)
         if call is None:
-            call = self._calls[sig] = self._load_or_compile(sig, args)
-        elif not callable(call):  # a future from prepare()
+            with self._lock:
+                call = self._calls.get(sig)
+                if call is None:
+                    call = self._calls[sig] = self._load_or_compile(sig, args)
+        if not callable(call):  # a future from prepare()
             call = self._calls[sig] = call.result()
         return call(*args)
 

@@ -164,6 +164,51 @@ def test_batch_matches_single_fits():
         np.testing.assert_allclose(b.x, single.x, rtol=1e-5, atol=1e-7)
 
 
+def test_batch_scan_rows_and_grid_are_each_sets_own():
+    """A chunk's scan rows and grid are chosen for all sets at once (vectorized): they must be exactly what one
+    set alone gets, also beyond the scan's row cap (where rows are chosen) and with masked values."""
+    from brdffit.fitting import batch as B
+    from brdffit.fitting import search as S
+    from brdffit.fitting.problem import Spec, bucket, prepare_data
+
+    sets = [_synthetic("ggx", {"kd": [0.1 + 0.2 * i, 0.3, 0.5], "f0": [0.4, 0.3, 0.2], "alpha_x": 0.05 + 0.2 * i,
+                               "alpha_y": 0.2}, n=1500, noise=0.02, seed=i) for i in range(3)]
+    import dataclasses
+
+    mask = np.ones(sets[1].values.shape, bool)
+    mask[::7, 1] = False
+    sets[1] = dataclasses.replace(sets[1], mask=mask)
+    spec = Spec(brdffit.get_model("ggx"), 3, "wls")
+    datas = [prepare_data(s, "wls", bucket(1500)) for s in sets]
+    rows = S.scan_rows(B._stack(datas))
+    cands, unit, idx = S.grid_base(spec, rows, 0)
+    for i, d in enumerate(datas):
+        own = S.scan_rows(d)
+        assert own["y"].shape[0] == S.SCAN_ROWS
+        for k, v in own.items():
+            np.testing.assert_array_equal(rows[k][i], v)
+        c1, u1, i1 = S.grid_base(spec, own, 0)
+        np.testing.assert_array_equal(cands[i], c1)
+        np.testing.assert_array_equal(unit, u1)
+    batch = fitting.fit_batch(sets, "ggx", progress=False)
+    for s, b in zip(sets, batch):
+        np.testing.assert_allclose(b.x, fitting.fit(s, "ggx").x, rtol=1e-5, atol=1e-7)
+
+
+def test_batch_chunks_are_few_shapes_with_little_padding():
+    from brdffit.fitting.batch import GRAIN, _chunk_size
+
+    sizes = set()
+    for n in range(1, 700):
+        size = _chunk_size(n, 64, False)
+        calls = -(-n // size)
+        assert size <= 64 and calls == -(-n // 64), n  # no more calls than full chunks need
+        assert calls * size - n < calls * GRAIN, n  # padding under GRAIN sets per call
+        sizes.add(size)
+    assert len(sizes) <= GRAIN + 64 // GRAIN  # a few compiled shapes for any number of sets
+    assert _chunk_size(5, 64, True) == 64  # a stream: always the one compiled shape
+
+
 def test_batch_shards_across_host_devices(tmp_path):
     code = (
         "import jax, numpy as np, brdffit\n"

@@ -18,6 +18,7 @@ partitions the vmapped calls; no scheduler of ours).
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Callable, Sequence
 
@@ -35,13 +36,53 @@ from .solvers import scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, to_unit
 
 
+def threads() -> int:
+    """Threads a chunk's compiled calls are split over: the CPUs this process may use (``BRDFFIT_THREADS``)."""
+    env = os.environ.get("BRDFFIT_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, min(len(os.sched_getaffinity(0)), 16))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, min(os.cpu_count() or 1, 16))
+
+
+_POOL: dict = {}
+
+
+def _split(fn, *args):
+    """``fn`` (a compiled function mapped over the leading, set axis) on :func:`threads` equal slices of the
+    sets at once, one thread each, the results joined.
+
+    Measured on 64 cook_torrance sets of 2,560 x 3 values on this 2-core machine: the solve of all 64 in one call
+    took 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
+    over the cores; the many small steps of an iterative solve run on one, so independent sets are run side by
+    side.  A chunk whose size the thread count does not divide runs as one call.
+    """
+    n = len(jax.tree_util.tree_leaves(args)[0])
+    k = threads()
+    if k == 1 or n < 2 or n % k:
+        k = 2 if (k > 1 and n >= 2 and n % 2 == 0) else 1
+    if k == 1:
+        return fn(*args)
+    pool = _POOL.get(k)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _POOL[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="brdffit-batch")
+    m = n // k
+    parts = [jax.tree_util.tree_map(lambda a, i=i: a[i * m:(i + 1) * m] if np.ndim(a) else a, args) for i in range(k)]
+    outs = list(pool.map(lambda part: jax.tree_util.tree_map(np.asarray, fn(*part)), parts))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+
+
 def _stack(dicts: Sequence[dict]) -> dict:
     return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}
 
 
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows."""
-    c = np.asarray(_batched(scan_fn, spec, "scan")(cands, rows))
+    c = np.asarray(_split(_batched(scan_fn, spec, "scan"), cands, rows))
     return np.where(np.isfinite(c), c, np.inf)
 
 
@@ -81,7 +122,7 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
         solve = solve_fn(spec, S._method(spec, method), max_steps, batched=True, continuation=False).fn
         sol = solve(*jax.device_put(args, sharding))
     else:
-        sol = _batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False)(*args)
+        sol = _split(_batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False), *args)
     xs, cost, steps, res = (np.asarray(a) for a in (sol.x, sol.cost, sol.steps, sol.result))
     cost = np.where(np.isfinite(cost), cost, np.inf)
     out = []
@@ -90,6 +131,20 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
         out.append(S.conclude(spec, sets[i], datas[i], datas[i], cands, unit, minima, first, xs[i, :n], cost[i, :n],
                               steps[i, :n], res[i, :n], seed, max_steps, method))
     return out
+
+
+#: chunk sizes above this are rounded up to a multiple of it: few compiled shapes, little padding
+GRAIN = 8
+
+
+def _chunk_size(n_sets: int, chunk: int, fixed: bool) -> int:
+    """Sets per compiled call: equal chunks of at most ``chunk`` (100 sets: 2 x 56, where a padded last chunk
+    of 64 computed 128 and measured 0.39 s against 0.32 s), rounded up to a multiple of GRAIN so that any number
+    of sets compiles one of a few shapes; ``fixed`` (a stream): always ``chunk``."""
+    if fixed:
+        return chunk
+    per = -(-n_sets // -(-n_sets // chunk))
+    return per if per <= GRAIN else min(chunk, -(-per // GRAIN) * GRAIN)
 
 
 def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", max_steps: int = 200,
@@ -130,9 +185,9 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     bar = tqdm(total=len(sets), desc=f"fitting {model.name}", unit="set", disable=not progress)
     for (c, n_pad), idx in groups.items():
         spec = Spec(model, c, loss)
-        # equal chunks of at most ``chunk`` sets (100 sets: two of 50, not 64 and a padded 64)
-        want = chunk if fixed_chunk else -(-len(idx) // -(-len(idx) // chunk))
-        size = max(n_dev, (want + n_dev - 1) // n_dev * n_dev)
+        size = max(n_dev, (_chunk_size(len(idx), chunk, fixed_chunk) + n_dev - 1) // n_dev * n_dev)
+        if sharding is None and size > 1 and size % 2:  # an even chunk runs as two halves side by side (_split)
+            size += 1
         check_memory(spec, n_pad, S.FIRST + starts - 1, size, max_memory)
         extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
         for begin in range(0, len(idx), size):
@@ -147,7 +202,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             has_sigma = np.array([s.sigma is not None for s in group])
             xs = np.stack([o.x for o in outs])
             summarize = _batched(summary_fn, spec, "summary")
-            summ = summarize(xs, dev, has_sigma) if sharding is None else summarize.fn(
+            summ = _split(summarize, xs, dev, has_sigma) if sharding is None else summarize.fn(
                 *jax.device_put((xs, stacked, has_sigma), sharding))
             summ = {k: np.asarray(v) for k, v in summ.items()}
             per = (time.perf_counter() - t0) / len(part)

@@ -100,7 +100,10 @@ def scan_rows(d: dict) -> dict:
         return d
     if not batched:
         y, m = y[None], m[None]
-    bright = np.max(np.where(m > 0, y, -np.inf), axis=2)  # (B, N)
+    masked = np.where(m > 0, y, -np.inf)
+    bright = masked[..., 0].copy()  # (B, N): the brightest channel (a loop: numpy's max over a short last axis is slow)
+    for c in range(1, masked.shape[-1]):
+        np.maximum(bright, masked[..., c], out=bright)
     peak = np.argpartition(-bright, PEAK_ROWS, axis=1)[:, :PEAK_ROWS]
     rest = np.ones(bright.shape, bool)
     np.put_along_axis(rest, peak, False, axis=1)
@@ -109,8 +112,13 @@ def scan_rows(d: dict) -> dict:
     rows = np.sort(np.concatenate([peak, rest], axis=1), axis=1)
     if not batched:
         return {k: (np.asarray(v)[rows[0]] if np.ndim(v) else v) for k, v in d.items()}
-    return {k: (np.take_along_axis(np.asarray(v), rows.reshape(rows.shape + (1,) * (np.ndim(v) - 2)), axis=1)
-                if np.ndim(v) >= 2 else v) for k, v in d.items()}
+    flat = (rows + n * np.arange(len(rows))[:, None]).ravel()  # one gather per array, over the sets' rows
+
+    def take(v):
+        v = np.asarray(v)
+        return v.reshape((-1,) + v.shape[2:])[flat].reshape(rows.shape + v.shape[2:])
+
+    return {k: (take(v) if np.ndim(v) >= 2 else v) for k, v in d.items()}
 
 
 def _row_shapes(d: dict) -> dict:
