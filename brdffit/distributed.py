@@ -19,7 +19,7 @@ does not matter while start-up does.  Dask's distributed is also a pure-Python
 wheel beside dask; Ray is a large wheel with its own raylet and object store.
 
 A real cluster: start a scheduler (``dask scheduler``) and workers
-(``dask worker tcp://SCHEDULER:8786 --nthreads 1``, one per core, each with
+(``BRDFFIT_THREADS=1 dask worker tcp://SCHEDULER:8786 --nthreads 1``, one per core, each with
 brdffit installed and the sample and output folders mounted at the same
 paths), then ``brdffit fit FOLDER -o OUT --scheduler tcp://SCHEDULER:8786``.
 ``--workers N`` starts a local cluster of N worker processes instead.
@@ -34,7 +34,9 @@ def local_cluster(workers: int):
     """A Dask client on a local cluster of ``workers`` processes of one thread each."""
     from distributed import Client, LocalCluster
 
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    # one worker per core: its batches run their compiled calls in one thread (not one per core each)
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                           env={"BRDFFIT_THREADS": "1"})
     return Client(cluster)
 
 

@@ -195,6 +195,23 @@ def test_batch_scan_rows_and_grid_are_each_sets_own():
         np.testing.assert_allclose(b.x, fitting.fit(s, "ggx").x, rtol=1e-5, atol=1e-7)
 
 
+def test_batch_threads_split_a_chunk_without_changing_results(monkeypatch):
+    """A chunk's compiled calls run as equal slices in threads side by side: the same numbers as one call."""
+    from brdffit.fitting import batch as B
+
+    sets = [_synthetic("cook_torrance", {"kd": 0.1 + 0.1 * i, "f0": 0.05, "roughness": 0.2 + 0.1 * i}, n=300,
+                       noise=0.01, seed=i) for i in range(4)]
+    monkeypatch.setenv("BRDFFIT_THREADS", "1")
+    assert B.threads() == 1
+    one = fitting.fit_batch(sets, "cook_torrance", progress=False)
+    monkeypatch.setenv("BRDFFIT_THREADS", "2")
+    two = fitting.fit_batch(sets, "cook_torrance", progress=False)
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.cov, b.cov)
+        assert a.converged and b.converged and a.warnings == b.warnings
+
+
 def test_batch_chunks_are_few_shapes_with_little_padding():
     from brdffit.fitting.batch import GRAIN, _chunk_size
 

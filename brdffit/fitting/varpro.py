@@ -27,6 +27,8 @@ from .problem import LINEAR_LOSSES, Spec
 
 #: 3^6: the bound patterns of at most six projected parameters are enumerated
 MAX_PATTERNS = 729
+#: scans of at most this many candidates run one candidate at a time (:func:`scan_costs`)
+SCAN_ONE_BY_ONE = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,10 +185,12 @@ def scan_costs(spec: Spec, thetas, d):
 
     The same numbers as :func:`residuals` at each theta, computed in the Gram form
     c'Gc - 2 b'c + const (every sum over samples one matrix product, :func:`_gram`),
-    one candidate after another (``lax.map``): measured on 48 candidates x 1,024
-    rows, 0.9 ms one at a time against 1.7 ms for blocks of 64 vmapped candidates,
-    and in a batch of 64 sets 0.8 ms against 2.1 ms per set (one candidate's rows
-    stay in cache; a vmapped block turns every small op into a batched one).
+    one candidate after another (``lax.map``) when there are at most
+    :data:`SCAN_ONE_BY_ONE`: measured on 48 candidates x 1,024 rows, 0.8-0.9 ms one
+    at a time against 1.0-1.7 ms for a vmapped block of 64, and in a batch of 64
+    sets 0.8 ms against 2.1 ms per set (one candidate's rows stay in cache).  More
+    candidates run in vmapped blocks of 64: there the loop's cost per candidate
+    made one at a time up to 2x slower (512 candidates of ggx+ggx, 256 of ward).
     For a basis shared by all channels (no per-channel theta); :func:`residuals`
     serves the others.
     """
@@ -201,7 +205,9 @@ def scan_costs(spec: Spec, thetas, d):
         cost = jnp.einsum("ck,ckl,cl->c", cols, gram, cols) - 2.0 * jnp.sum(rhs * cols, -1) + const
         return 0.5 * jnp.maximum(cost, 0.0)
 
-    return jax.lax.map(one, thetas)
+    # few candidates (one shape parameter: 48) one at a time; many (a 2-4 parameter grid: 256-512) in vmapped
+    # blocks of 64, where a loop's per-candidate cost measured up to 2x slower (ggx+ggx, ward)
+    return jax.lax.map(one, thetas) if thetas.shape[0] <= SCAN_ONE_BY_ONE else jax.lax.map(one, thetas, batch_size=64)
 
 
 def assemble(spec: Spec, theta, cols):
