@@ -11,9 +11,11 @@ results as a loop of single fits (the tests hold them to 1e-6) without a
 loop's per-call overhead.
 
 Sets are grouped into buckets of equal channel count and padded size (each
-bucket compiles once), and processed ``chunk`` sets at a time; with several
-devices a chunk is sharded along the batch axis with ``jax.sharding`` (XLA
-partitions the vmapped calls; no scheduler of ours).
+bucket compiles once), and processed ``chunk`` sets at a time; on one device a
+chunk's compiled calls run as equal slices of its sets in threads side by side,
+one per core (:func:`_split`); with several devices a chunk is sharded along the
+batch axis with ``jax.sharding`` (XLA partitions the vmapped calls; no scheduler
+of ours).
 """
 
 from __future__ import annotations
