@@ -28,6 +28,7 @@ import hashlib
 import os
 import pickle
 import platform
+import threading
 from pathlib import Path
 
 import jax
@@ -101,8 +102,6 @@ class cached:
     """
 
     def __init__(self, name: str, fn, enabled: bool = True):
-        import threading
-
         self.name, self.fn = name, fn
         self.enabled = enabled
         self._calls: dict = {}

@@ -59,12 +59,12 @@ def _split(fn, *args):
     Measured on 64 cook_torrance sets of 2,560 x 3 values on this 2-core machine: the solve of all 64 in one call
     took 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
     over the cores; the many small steps of an iterative solve run on one, so independent sets are run side by
-    side.  A chunk whose size the thread count does not divide runs as one call.
+    side.  A chunk whose size the thread count does not divide runs as two halves, or as one call when odd.
     """
     n = len(jax.tree_util.tree_leaves(args)[0])
     k = threads()
-    if k == 1 or n < 2 or n % k:
-        k = 2 if (k > 1 and n >= 2 and n % 2 == 0) else 1
+    if n % k:  # the sets do not divide evenly: two halves where they do
+        k = 2 if k > 1 and n % 2 == 0 else 1
     if k == 1:
         return fn(*args)
     pool = _POOL.get(k)
@@ -188,7 +188,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     for (c, n_pad), idx in groups.items():
         spec = Spec(model, c, loss)
         size = max(n_dev, (_chunk_size(len(idx), chunk, fixed_chunk) + n_dev - 1) // n_dev * n_dev)
-        if sharding is None and size > 1 and size % 2:  # an even chunk runs as two halves side by side (_split)
+        if sharding is None and size > 1 and size % 2 and threads() > 1:  # even: two halves side by side (_split)
             size += 1
         check_memory(spec, n_pad, S.FIRST + starts - 1, size, max_memory)
         extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
