@@ -28,6 +28,7 @@ import hashlib
 import os
 import pickle
 import platform
+import shutil
 import threading
 from pathlib import Path
 
@@ -73,9 +74,39 @@ def signature(args) -> tuple:
                         bool(getattr(a, "weak_type", False))) for a in leaves)
 
 
+#: runtime folders kept: this build's and the three used most recently (another environment, the last release)
+KEEP = 4
+
+
 def folder() -> str | None:
+    """This build's folder of executables: one per :func:`runtime_key`, so that old builds' entries can go."""
     root = _cache_root()
-    return None if root is None else os.path.join(root, "executables")
+    return None if root is None else os.path.join(root, "executables", runtime_key()[:16])
+
+
+_TOUCHED: set = set()
+
+
+def _touch(current: str) -> None:
+    """Mark this build's folder used (its mtime) once per process, and remove the folders of all but the KEEP - 1
+    other builds used last, and entries of the flat layout from before folders: the cache grew by every
+    executable of every brdffit and jax build (2.8 GB here).  A race with another process costs a recompile."""
+    if current in _TOUCHED:
+        return
+    _TOUCHED.add(current)
+    try:
+        os.utime(current)
+        parent = os.path.dirname(current)
+        entries = [e for e in os.scandir(parent) if e.path != current]
+        builds = sorted((e for e in entries if e.is_dir(follow_symlinks=False)), key=lambda e: e.stat().st_mtime,
+                        reverse=True)
+        for e in builds[KEEP - 1:]:
+            shutil.rmtree(e.path, ignore_errors=True)
+        for e in entries:
+            if e.is_file(follow_symlinks=False) and e.name.endswith(".bin"):
+                os.unlink(e.path)
+    except OSError:
+        pass
 
 
 _POOL = None
@@ -98,12 +129,16 @@ class cached:
     starts loading or compiling the executable for some arguments in the
     background, so that a command can get several ready at once (measured: a
     first fit's three compilations overlap on two cores).  ``enabled=False``
-    (or no cache folder) leaves it a plain jitted function.
+    (or no cache folder) leaves it a plain jitted function.  ``options`` are
+    XLA options for this function's compilation alone (part of its key).
     """
 
-    def __init__(self, name: str, fn, enabled: bool = True):
+    def __init__(self, name: str, fn, enabled: bool = True, options: dict | None = None):
         self.name, self.fn = name, fn
         self.enabled = enabled
+        self.options = dict(options or {})
+        if self.options:
+            self.name = f"{name}/xla:{sorted(self.options.items())}"
         self._calls: dict = {}
         self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
 
@@ -119,6 +154,12 @@ class cached:
             call = self._calls[sig] = call.result()
         return call(*args)
 
+    def resolve(self, *args):
+        """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
+        calls) skips the signature lookup of each call (measured 65 us a call)."""
+        self(*args)
+        return self._calls[signature(args)]
+
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
         sig = signature(args)
@@ -131,7 +172,7 @@ class cached:
                 self._calls[sig] = _pool().submit(self._load_or_compile, sig, shaped, True)
             else:  # trace and lower here (Python: the GIL), compile there (XLA: two at a time)
                 lowered = self.fn.lower(*shaped)
-                self._calls[sig] = _pool().submit(self._compile, lowered, path)
+                self._calls[sig] = _pool().submit(self._compile, lowered, path, self.options)
 
     def _path(self, sig) -> str | None:
         root = folder() if self.enabled else None
@@ -143,7 +184,7 @@ class cached:
     def _load_or_compile(self, sig, args, ahead: bool = False):
         path = self._path(sig)
         if path is None:
-            return self.fn.lower(*args).compile() if ahead else self.fn
+            return self.fn.lower(*args).compile(self.options or None) if ahead or self.options else self.fn
         from jax.experimental import serialize_executable as se
 
         try:
@@ -153,17 +194,19 @@ class cached:
                 from jax._src.lax import linalg
 
                 linalg.initialize_lapack()
-            return se.deserialize_and_load(payload, in_tree, out_tree)
+            loaded = se.deserialize_and_load(payload, in_tree, out_tree)
+            _touch(os.path.dirname(path))
+            return loaded
         except FileNotFoundError:
             pass
         except Exception:  # noqa: BLE001 - truncated, corrupt, or from another build: replaced below
             pass
-        return self._compile(self.fn.lower(*args), path)
+        return self._compile(self.fn.lower(*args), path, self.options)
 
     @staticmethod
-    def _compile(lowered, path):
+    def _compile(lowered, path, options=None):
         """Compile, and keep the executable at ``path`` (None: nowhere)."""
-        compiled = lowered.compile()
+        compiled = lowered.compile(options or None)
         if path is not None:
             try:
                 from jax.experimental import serialize_executable as se
@@ -173,6 +216,7 @@ class cached:
                 os.makedirs(os.path.dirname(path), exist_ok=True)
                 lapack = "lapack" in compiled.as_text()
                 write_bytes(path, pickle.dumps((*se.serialize(compiled), lapack), protocol=pickle.HIGHEST_PROTOCOL))
+                _touch(os.path.dirname(path))
             except Exception:  # noqa: BLE001 - a read-only folder or an executable that cannot serialize: no cache
                 pass
         return compiled

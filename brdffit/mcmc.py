@@ -148,8 +148,14 @@ def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
         out = ll + lp
         return jnp.where(inside & jnp.isfinite(out), out, -jnp.inf)
 
+    # XLA's YNNPACK fusion of the final sum made each call 0.37 ms instead of 0.19 ms (oren_nayar, 8 walkers x
+    # 1,536 x 3 values, measured): this one function is compiled without it
     return cached(f"mcmc/logprob/{spec.key}/{noise_scale}/{likelihood}/{','.join(kinds)}",
-                  jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model))
+                  jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model),
+                  options=NO_YNN)
+
+
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,12 +191,18 @@ class _Problem:
             r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
             self.s0 = float(math.sqrt(max(r @ r, 1e-300) / max(self.n_used - self.layout.size, 1)))
         self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
+        self.s0, self.n_used = jnp.asarray(self.s0), jnp.asarray(self.n_used)  # weak-typed scalars, moved once
+        self._calls = {}
         self.labels = self.layout.labels + ((LOG_NOISE,) if noise_scale else ())
         self.n_dim = len(self.labels)
         self.stderr = np.sqrt(np.abs(np.diagonal(np.asarray(fit_result.cov, float))))  # nan at a bound
 
     def __call__(self, thetas):
-        return np.asarray(self.fn(jnp.asarray(thetas), self.d, self.s0, self.n_used))
+        thetas = np.asarray(thetas, float)
+        call = self._calls.get(thetas.shape)  # emcee asks for all walkers once, then for each half
+        if call is None:
+            call = self._calls[thetas.shape] = self.fn.resolve(thetas, self.d, self.s0, self.n_used)
+        return np.asarray(call(thetas, self.d, self.s0, self.n_used))
 
     def initial_ball(self, walkers, rng):
         """Walkers in a small ball about the optimum, strictly inside the bounds."""
@@ -242,11 +254,11 @@ def _diagnostics(sampler, steps):
     return tau, burn, thin, long_enough, msg
 
 
-def _arviz_diagnostics(chain: Chain) -> dict:
-    """R-hat and the bulk and tail effective sample sizes of each column after burn-in, computed by ArviZ
-    (one ArviZ chain per walker): ``rhat``, ``ess_bulk``, ``ess_tail``, lists in the order of the labels.
-    emcee's integrated autocorrelation time (above) stays: ArviZ does not compute that quantity."""
-    from .export.arviz import diagnostics
+def _rank_diagnostics(chain: Chain) -> dict:
+    """R-hat and the bulk and tail effective sample sizes of each column after burn-in (one chain per walker;
+    :mod:`brdffit.convergence`, equal to ArviZ's): ``rhat``, ``ess_bulk``, ``ess_tail``, lists in the order of
+    the labels.  emcee's integrated autocorrelation time (above) stays: it sets burn-in and thinning."""
+    from .convergence import diagnostics
 
     return diagnostics(chain.get_chain(chain.burn_in))
 
@@ -323,7 +335,7 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
     {param: {mean, std, q2.5, q16, q50, q84, q97.5}} (lists per channel for
     colour parameters), ``mcmc`` the diagnostics (walkers, steps, burn_in, thin,
     acceptance_fraction, autocorr_time, long_enough, message; rhat, ess_bulk and ess_tail per label,
-    by ArviZ), ``chain`` the
+    as ArviZ computes them), ``chain`` the
     :class:`~brdffit.results.Chain` (written beside the fit file by
     :func:`~brdffit.results.save_fit`).
     """
@@ -350,7 +362,7 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
     tau, burn, thin, long_enough, msg = _diagnostics(sampler, steps)
     chain = Chain(sampler.get_chain(), sampler.get_log_prob(), prob.labels, prob.x_fit, burn, thin)
     mcmc = {"walkers": int(walkers), "steps": int(steps), "burn_in": int(burn), "thin": int(thin),
-            **_arviz_diagnostics(chain),
+            **_rank_diagnostics(chain),
             "acceptance_fraction": float(np.mean(sampler.acceptance_fraction)),
             "autocorr_time": [float(t) if np.isfinite(t) else None for t in tau],
             "long_enough": long_enough, "message": msg, "likelihood": likelihood,

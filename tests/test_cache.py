@@ -32,6 +32,11 @@ def _compiles(stderr):
     return sum(1 for line in stderr.splitlines() if line.startswith("Compiling "))
 
 
+def _build_folder(cache):
+    (sub,) = (cache / "executables").iterdir()
+    return sub
+
+
 def _x(out):
     return json.loads(out.read_text())["x"]
 
@@ -41,7 +46,7 @@ def test_second_process_compiles_nothing_and_corrupt_entries_are_replaced(tmp_pa
     out, err, code = _fit(sample_file, tmp_path / "a.json", cache)
     assert code == 0, err
     assert _compiles(err) >= 3  # scan, solve, summary
-    entries = sorted((cache / "executables").iterdir())
+    entries = sorted(_build_folder(cache).iterdir())
     assert len(entries) >= 3
     _, err2, code = _fit(sample_file, tmp_path / "b.json", cache)
     assert code == 0 and _compiles(err2) == 0, err2
@@ -72,7 +77,7 @@ def test_concurrent_processes_share_a_cache(tmp_path, sample_file):
     assert _x(tmp_path / "0.json") == _x(tmp_path / "1.json")
     _, err, code = _fit(sample_file, tmp_path / "2.json", cache)
     assert code == 0 and _compiles(err) == 0, err  # whichever wrote last, the entries are whole
-    assert not [n for n in os.listdir(cache / "executables") if ".tmp" in n]
+    assert not [n for n in os.listdir(_build_folder(cache)) if ".tmp" in n]
 
 
 def test_the_key_changes_with_jax_and_with_brdffit(monkeypatch):
@@ -91,3 +96,21 @@ def test_the_key_changes_with_jax_and_with_brdffit(monkeypatch):
     assert aot.runtime_key() != base
     monkeypatch.delenv("XLA_FLAGS")
     aot.runtime_key.cache_clear()
+
+
+def test_old_builds_are_removed_and_the_last_ones_kept(tmp_path, sample_file):
+    """Every brdffit or jax build used to add its executables to one folder forever (2.8 GB on this machine)."""
+    cache = tmp_path / "cache"
+    ex = cache / "executables"
+    ex.mkdir(parents=True)
+    for k in range(6):  # six older builds, the newest last
+        (ex / f"old{k}").mkdir()
+        (ex / f"old{k}" / "e.bin").write_bytes(b"x")
+        os.utime(ex / f"old{k}", (1e9 + k, 1e9 + k))
+    (ex / "flat.bin").write_bytes(b"x")  # the layout before build folders
+    _, err, code = _fit(sample_file, tmp_path / "a.json", cache)
+    assert code == 0, err
+    left = sorted(p.name for p in ex.iterdir())
+    new = [n for n in left if not n.startswith("old")]
+    assert len(left) == aot.KEEP and [n for n in left if n.startswith("old")] == ["old3", "old4", "old5"], left
+    assert len(new) == 1 and len(list((ex / new[0]).iterdir())) >= 3  # this build's scan, solve and summary

@@ -298,6 +298,44 @@ def test_posterior_reports_arviz_rhat_and_ess(mcmc_fit):
     assert all(0.95 < v < 1.3 for v in m["rhat"]) and all(v > 20 for v in m["ess_bulk"])
 
 
+def _ar1(rng, shape, phi):
+    e = rng.standard_normal(shape)
+    x = np.empty(shape)
+    x[0] = e[0]
+    for t in range(1, shape[0]):
+        x[t] = phi * x[t - 1] + e[t]
+    return x
+
+
+@pytest.mark.parametrize("shape,phi", [((1000, 16, 3), 0.9), ((501, 8, 2), 0.5), ((37, 6, 2), 0.99)])
+def test_rank_diagnostics_equal_arviz(shape, phi):
+    """brdffit.convergence (written to keep arviz's 0.7 s import off --mcmc) gives ArviZ's own numbers:
+    odd lengths, few draws, strong autocorrelation, a skewed column, walkers that disagree, a constant column."""
+    import warnings
+
+    from brdffit.convergence import diagnostics
+
+    az = bx.import_arviz()
+    rng = np.random.default_rng(1)
+    x = _ar1(rng, shape, phi)
+    x[:, :, -1] = np.exp(x[:, :, -1])
+    x[:, :2, 0] += 0.5
+    x = np.concatenate([x, np.full(shape[:2] + (1,), 0.25)], axis=2)
+    ours = diagnostics(x)
+    for j in range(x.shape[2]):
+        c = x[:, :, j].T
+        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            theirs = {"rhat": az.rhat(c), "ess_bulk": az.ess(c, method="bulk"), "ess_tail": az.ess(c, method="tail")}
+        for k, v in theirs.items():
+            v = float(v)
+            if np.isfinite(v):
+                assert ours[k][j] == pytest.approx(v, rel=1e-9), (k, j)
+            else:
+                assert ours[k][j] is None, (k, j)
+    assert ours["rhat"][-1] is None and ours["ess_bulk"][-1] == 2 * (x.shape[0] // 2) * x.shape[1]  # halves: odd drops one
+
+
 def test_arviz_netcdf_reads_back_and_loo_works(mcmc_fit):
     d, _ = mcmc_fit
     r = ex.export(d / "lam.json", "arviz", d / "post.nc")

@@ -16,8 +16,8 @@ Python", JOSS 4(33), 1143; the InferenceData schema):
     ``y``: the measured values (the fitted ones, sample-major then channel; masked values are left out).
 
 The attributes hold the fit's metadata (model, channels, sample file, likelihood, burn-in, thin, and
-the fit file's JSON under ``brdffit_fit``).  :func:`diagnostics` is R-hat and the bulk and tail effective
-sample sizes of a chain, computed by ArviZ (``brdffit fit --mcmc`` prints them).
+the fit file's JSON under ``brdffit_fit``).  The R-hat and effective sample sizes that ``brdffit fit --mcmc``
+prints are :mod:`brdffit.convergence`'s (the same numbers as ArviZ's, without importing it).
 """
 
 from __future__ import annotations
@@ -45,24 +45,6 @@ def import_arviz():
         import arviz
 
     return arviz
-
-
-def diagnostics(chain: np.ndarray) -> dict:
-    """R-hat (rank-normalised, split), bulk and tail ESS per column of a (steps, walkers, dim) chain, by
-    ArviZ (Vehtari et al. 2021, "Rank-normalization, folding, and localization: an improved R-hat", Bayesian
-    Analysis 16(2)).  Walkers of one ensemble are not independent chains: R-hat near 1 is necessary, not
-    sufficient."""
-    az = import_arviz()
-    c = np.asarray(chain, float)
-    out = {"rhat": [], "ess_bulk": [], "ess_tail": []}
-    for j in range(c.shape[2]):
-        x = c[:, :, j].T  # (chain, draw) = (walker, step)
-        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
-            warnings.simplefilter("ignore", RuntimeWarning)  # a constant column: R-hat and ESS are NaN
-            vals = (float(az.rhat(x)), float(az.ess(x, method="bulk")), float(az.ess(x, method="tail")))
-        for k, v in zip(out, vals):
-            out[k].append(v if math.isfinite(v) else None)
-    return out
 
 
 def _samples(fitfile: FitFile, samples):
@@ -195,5 +177,5 @@ def read(path):
         return az.from_netcdf(os.fspath(path))
 
 
-__all__ = ["MAX_VALUES", "diagnostics", "import_arviz", "inference_data", "pointwise_log_likelihood", "read",
+__all__ = ["MAX_VALUES", "import_arviz", "inference_data", "pointwise_log_likelihood", "read",
            "write"]
