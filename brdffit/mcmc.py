@@ -255,12 +255,25 @@ def _diagnostics(sampler, steps):
 
 
 def _rank_diagnostics(chain: Chain) -> dict:
-    """R-hat and the bulk and tail effective sample sizes of each column after burn-in (one chain per walker;
-    :mod:`brdffit.convergence`, equal to ArviZ's): ``rhat``, ``ess_bulk``, ``ess_tail``, lists in the order of
-    the labels.  emcee's integrated autocorrelation time (above) stays: it sets burn-in and thinning."""
-    from .convergence import diagnostics
+    """R-hat (rank-normalised, split: the larger of bulk and folded) and the bulk and tail effective sample sizes
+    of each column after burn-in, one chain per walker (Vehtari et al. 2021, "Rank-normalization, folding, and
+    localization: an improved R-hat", Bayesian Analysis 16(2)): ``rhat``, ``ess_bulk``, ``ess_tail``, lists in
+    the order of the labels, None where not finite (a constant column).  Computed by ArviZ's array functions
+    (``arviz_stats.base``, numpy and scipy only): ``import arviz`` (xarray, pandas, matplotlib) took 0.74 s of
+    ``--mcmc``; they are the same numbers (tested).  emcee's integrated autocorrelation time (above) stays: it
+    sets burn-in and thinning.  Walkers of one ensemble are not independent chains: R-hat near 1 is necessary,
+    not sufficient."""
+    import warnings
 
-    return diagnostics(chain.get_chain(chain.burn_in))
+    from arviz_stats.base import array_stats
+
+    x = np.asarray(chain.get_chain(chain.burn_in), float)  # (draw, chain, dim)
+    with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)  # a constant column: R-hat is NaN
+        vals = {"rhat": array_stats.rhat(x, chain_axis=1, draw_axis=0, method="rank"),
+                "ess_bulk": array_stats.ess(x, chain_axis=1, draw_axis=0, method="bulk"),
+                "ess_tail": array_stats.ess(x, chain_axis=1, draw_axis=0, method="tail", prob=(0.05, 0.95))}
+    return {k: [float(v) if math.isfinite(v) else None for v in np.ravel(a)] for k, a in vals.items()}
 
 
 #: with steps=None: check the chain every CHECK_EVERY steps, stop at 50 autocorrelation times (and a tau

@@ -308,12 +308,13 @@ def _ar1(rng, shape, phi):
 
 
 @pytest.mark.parametrize("shape,phi", [((1000, 16, 3), 0.9), ((501, 8, 2), 0.5), ((37, 6, 2), 0.99)])
-def test_rank_diagnostics_equal_arviz(shape, phi):
-    """brdffit.convergence (written to keep arviz's 0.7 s import off --mcmc) gives ArviZ's own numbers:
-    odd lengths, few draws, strong autocorrelation, a skewed column, walkers that disagree, a constant column."""
+def test_mcmc_diagnostics_are_arvizs(shape, phi):
+    """--mcmc's R-hat and ESS (ArviZ's light array functions, arviz_stats) equal what ``arviz`` itself gives for
+    each walker as a chain: odd lengths, few draws, strong autocorrelation, a skewed column, walkers that
+    disagree, a constant column; the axes (steps, walkers) are not swapped and burn-in is left out."""
     import warnings
 
-    from brdffit.convergence import diagnostics
+    from brdffit.results import Chain
 
     az = bx.import_arviz()
     rng = np.random.default_rng(1)
@@ -321,9 +322,12 @@ def test_rank_diagnostics_equal_arviz(shape, phi):
     x[:, :, -1] = np.exp(x[:, :, -1])
     x[:, :2, 0] += 0.5
     x = np.concatenate([x, np.full(shape[:2] + (1,), 0.25)], axis=2)
-    ours = diagnostics(x)
+    burn = shape[0] // 10
+    x[:burn] += 100.0  # a burn-in far away: left out, or R-hat would show it
+    labels = tuple(f"p{j}" for j in range(x.shape[2]))
+    ours = mcmc._rank_diagnostics(Chain(x, np.zeros(shape[:2]), labels, np.zeros(x.shape[2]), burn, 1))
     for j in range(x.shape[2]):
-        c = x[:, :, j].T
+        c = x[burn:, :, j].T  # (chain, draw) = (walker, step)
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
             theirs = {"rhat": az.rhat(c), "ess_bulk": az.ess(c, method="bulk"), "ess_tail": az.ess(c, method="tail")}
@@ -333,7 +337,25 @@ def test_rank_diagnostics_equal_arviz(shape, phi):
                 assert ours[k][j] == pytest.approx(v, rel=1e-9), (k, j)
             else:
                 assert ours[k][j] is None, (k, j)
-    assert ours["rhat"][-1] is None and ours["ess_bulk"][-1] == 2 * (x.shape[0] // 2) * x.shape[1]  # halves: odd drops one
+    assert ours["rhat"][-1] is None and ours["rhat"][0] is not None
+
+
+def test_mcmc_does_not_import_arviz(tmp_path):
+    """``import arviz`` (xarray, pandas, matplotlib) was 0.74 s of a 5 s budget for --mcmc."""
+    s, _ = synth.generate("lambert", {"albedo": [0.5, 0.3, 0.2]}, "hemisphere", seed=0, n=100,
+                          noise=synth.Instrument(gain=0.02, floor=1e-3))
+    io.write_csv(tmp_path / "lam.csv", s)
+    code = ("import sys; from brdffit.cli.main import main; "
+            f"rc = main(['fit', {str(tmp_path / 'lam.csv')!r}, '--model', 'lambert', '--mcmc', '--steps', '200', "
+            f"'-q', '-o', {str(tmp_path / 'lam.json')!r}]); "
+            "print('ARVIZ' if 'arviz' in sys.modules else 'NO-ARVIZ'); sys.exit(rc)")
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "NO-ARVIZ"
+    assert json.loads((tmp_path / "lam.json").read_text())["mcmc"]["rhat"][0] is not None
 
 
 def test_arviz_netcdf_reads_back_and_loo_works(mcmc_fit):

@@ -17,7 +17,7 @@ Python", JOSS 4(33), 1143; the InferenceData schema):
 
 The attributes hold the fit's metadata (model, channels, sample file, likelihood, burn-in, thin, and
 the fit file's JSON under ``brdffit_fit``).  The R-hat and effective sample sizes that ``brdffit fit --mcmc``
-prints are :mod:`brdffit.convergence`'s (the same numbers as ArviZ's, without importing it).
+prints are ArviZ's too, from its light array functions (``arviz_stats.base``, see :mod:`brdffit.mcmc`).
 """
 
 from __future__ import annotations

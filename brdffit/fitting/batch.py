@@ -84,7 +84,7 @@ def _stack(dicts: Sequence[dict]) -> dict:
 
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows."""
-    c = np.asarray(_split(_batched(scan_fn, spec, "scan"), cands, rows))
+    c = np.asarray(_split(_batched(scan_fn, spec, "scan"), S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
     return np.where(np.isfinite(c), c, np.inf)
 
 

@@ -38,6 +38,7 @@ Losses that are not affine in the model (``huber``, ``log``, ...) search with
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -164,8 +165,31 @@ def _distinct(order: np.ndarray, unit: np.ndarray, k: int) -> list[int]:
 
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (K, C), non-finite as inf."""
-    c = np.asarray(scan_fn(spec)(cands, rows))
+    c = np.asarray(scan_fn(spec)(pad_candidates(spec, cands), rows))[: cands.shape[-2]]
     return np.where(np.isfinite(c), c, np.inf)
+
+
+@functools.lru_cache(maxsize=None)
+def scan_width(spec: Spec) -> int:
+    """The candidate count every scan of a model with a surrogate is padded to (0: none): its starts from the
+    surrogate (8 for a conductor) and its restart (9) then share one executable, one compile (1.2-1.3 s of a
+    first run, measured on ggx_conductor) fewer."""
+    sur = spec.model.surrogate
+    if sur is None:
+        return 0
+    layout = surrogate_spec(spec).layout
+    n = len(sur.starts(layout.unflatten(layout.default)))
+    if sur.restarts is not None:
+        n = max(n, len(sur.restarts(spec.layout.unflatten(spec.layout.default))) + 1)
+    return n
+
+
+def pad_candidates(spec: Spec, cands: np.ndarray) -> np.ndarray:
+    """Candidates (..., K, P) padded to :func:`scan_width` with copies of the last (their costs are cut off)."""
+    k, w = cands.shape[-2], scan_width(spec)
+    if k >= w:
+        return cands
+    return np.concatenate([cands, np.repeat(cands[..., -1:, :], w - k, axis=-2)], axis=-2)
 
 
 def _grid_size(spec: Spec) -> int:
@@ -184,10 +208,7 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
     if spec.model.surrogate is not None:
         sur = Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
         prepare(sur, d_host, max_steps=max_steps)
-        n_cand = len(spec.model.surrogate.starts(sur.layout.unflatten(sur.layout.default)))
-        if spec.model.surrogate.restarts is not None:  # restart() scans the solution with its candidates
-            n_again = len(spec.model.surrogate.restarts(spec.layout.unflatten(spec.layout.default)))
-            scan_fn(spec).prepare(np.zeros((n_again + 1, p)), rows)
+        n_cand = scan_width(spec)  # the starts mapped from the surrogate, and restart()'s scan, padded alike
     elif spec.loss not in LINEAR_LOSSES and can_project(Spec(spec.model, spec.n_channels, "wls")):
         prepare(Spec(spec.model, spec.n_channels, "wls"), d_host, max_steps=max_steps)
         n_cand = 0
