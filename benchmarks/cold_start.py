@@ -6,8 +6,10 @@
    ``benchmarks/scipy_fit.py`` (reads the same CSV, fits the same model with scipy's least_squares on a numpy
    formula, writes JSON) run as processes in alternation, ``--pairs`` times, with brdffit's executable cache
    warm (one untimed run first); the median of the per-pair ratios is reported.
-2. *First runs* (``--first-runs``): each model's first fit after install, every cache empty (a fresh
-   ``BRDFFIT_CACHE_DIR`` per model), on red_plastic; then the second run.
+2. *First runs* (``--first-runs``): each model's first fit after install (``scripts/setup.sh``, which builds
+   the exported modules of ``python -m brdffit.prebuild``), the executable cache empty (a fresh
+   ``BRDFFIT_CACHE_DIR`` per model), on red_plastic; then the second run; then a first run without the
+   exported modules (``BRDFFIT_EXPORTS`` pointed at an empty folder: every cache empty).
 3. ``brdffit fit --mcmc`` (2,000 steps, default walkers) on matte_clay and ``brdffit render FIT.json`` of a
    sphere, each cold (empty cache) and warm.
 All whole-process wall times, measured here, on this machine, in the same run.
@@ -70,8 +72,12 @@ def first_runs(tmp: str, models=FIRST_MODELS) -> list[dict]:
     for m in models:
         env = env_with(os.path.join(tmp, f"cache-{m}"))
         cmd = BRDFFIT + ["fit", csv, "--model", m, "-o", os.path.join(tmp, f"{m}.json")]
-        rows.append({"model": m, "first_s": wall(cmd, env), "second_s": wall(cmd, env)})
-        print(f"  {m:<24} first {rows[-1]['first_s']:.2f} s, second {rows[-1]['second_s']:.2f} s", flush=True)
+        row = {"model": m, "first_s": wall(cmd, env), "second_s": wall(cmd, env)}
+        bare = {**env_with(os.path.join(tmp, f"cache-{m}-bare")), "BRDFFIT_EXPORTS": os.path.join(tmp, "none")}
+        row["bare_s"] = wall(cmd, bare)  # as if scripts/setup.sh had not built the exported modules
+        rows.append(row)
+        print(f"  {m:<24} first {row['first_s']:.2f} s, second {row['second_s']:.2f} s, first without exported "
+              f"modules {row['bare_s']:.2f} s", flush=True)
     return rows
 
 
@@ -106,7 +112,7 @@ def main(argv=None) -> int:
                   f"| **median ratio of {p['pairs']} alternating pairs** | **{p['ratio_median']:.2f}x** |", ""]
         print("\n".join(lines), flush=True)
         extra = mcmc_and_render(tmp)
-        more = ["| command | cold (empty cache) s | warm s |", "|---|---|---|",
+        more = ["| command | cold (empty executable cache) s | warm s |", "|---|---|---|",
                 f"| `brdffit fit --mcmc --steps 2000` (matte_clay, oren_nayar) | {extra['mcmc_cold_s']:.2f} | "
                 f"{extra['mcmc_warm_s']:.2f} |",
                 f"| `brdffit render FIT.json` (sphere, 512x512) | {extra['render_cold_s']:.2f} | "
@@ -124,8 +130,9 @@ def main(argv=None) -> int:
             else:
                 models = tuple(args.models.split(","))
             rows = first_runs(tmp, models)
-            lines += ["| model | first run after install s | second run s |", "|---|---|---|"]
-            lines += [f"| {r['model']} | {r['first_s']:.2f} | {r['second_s']:.2f} |" for r in rows]
+            lines += ["| model | first run after install s | second run s | first run, no exported modules s |",
+                      "|---|---|---|---|"]
+            lines += [f"| {r['model']} | {r['first_s']:.2f} | {r['second_s']:.2f} | {r['bare_s']:.2f} |" for r in rows]
     if args.output:
         with open(args.output, "w") as f:
             f.write("\n".join(lines) + "\n")

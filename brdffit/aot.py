@@ -19,6 +19,15 @@ so brdffit does not use it); a read-only or missing cache folder only makes
 every run compile, quietly.  ``BRDFFIT_CACHE_DIR`` moves the cache,
 ``BRDFFIT_NO_CACHE=1`` turns it off.  The entries are pickles of XLA
 executables: like JAX's cache, a cache folder is trusted as the user's own.
+
+A process that finds no executable must compile one, and before this trace and
+lower the function (0.3-1 s each, in Python, while the other core compiles).
+:func:`brdffit.prebuild.build` (``python -m brdffit.prebuild``, run by ``scripts/setup.sh``) exports
+the functions of the built-in models' default fits once, as StableHLO with the
+sample and start counts symbolic (``jax.export`` shape polymorphism), so that a
+first run lowers the stored module instead of tracing.  A function whose code
+needs concrete sizes is left to trace; a stale or corrupt module is traced
+around, quietly.
 """
 
 from __future__ import annotations
@@ -109,6 +118,28 @@ def _touch(current: str) -> None:
         pass
 
 
+#: exported StableHLO modules of the built-in models' fit functions, built at install (``python -m brdffit.aot``,
+#: run by scripts/setup.sh): portable (no CPU or device in their key), each serves every sample count
+EXPORTS = os.environ.get("BRDFFIT_EXPORTS") or str(Path(__file__).parent / "_exported")
+_BUILDING = False
+_BUILT: list = []
+_KEPT: set = set()
+
+
+@functools.lru_cache(maxsize=1)
+def export_key() -> str:
+    """What an exported module depends on: jax, jaxlib, float64 mode and brdffit's source."""
+    import jaxlib
+
+    h = hashlib.sha256()
+    for part in (jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64)):
+        h.update(part.encode() + b"\0")
+    for p in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(str(p.relative_to(Path(__file__).parent)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 _POOL = None
 
 
@@ -131,11 +162,15 @@ class cached:
     first fit's three compilations overlap on two cores).  ``enabled=False``
     (or no cache folder) leaves it a plain jitted function.  ``options`` are
     XLA options for this function's compilation alone (part of its key).
+    ``poly`` are the positions of the arguments whose leading axis (samples,
+    starts) may be any size: their exported module (:func:`build`) serves every
+    size, and a first run compiles it without tracing.
     """
 
-    def __init__(self, name: str, fn, enabled: bool = True, options: dict | None = None):
+    def __init__(self, name: str, fn, enabled: bool = True, options: dict | None = None, poly: tuple = ()):
         self.name, self.fn = name, fn
         self.enabled = enabled
+        self.poly = tuple(poly)
         self.options = dict(options or {})
         if self.options:
             self.name = f"{name}/xla:{sorted(self.options.items())}"
@@ -167,12 +202,74 @@ class cached:
             shaped = jax.tree_util.tree_map(
                 lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
                 if hasattr(a, "shape") else a, args)
+            if _BUILDING:
+                self._export(shaped)
+                return
             path = self._path(sig)
             if path is not None and os.path.exists(path):
                 self._calls[sig] = _pool().submit(self._load_or_compile, sig, shaped, True)
             else:  # trace and lower here (Python: the GIL), compile there (XLA: two at a time)
-                lowered = self.fn.lower(*shaped)
+                lowered = self._lower(shaped)
                 self._calls[sig] = _pool().submit(self._compile, lowered, path, self.options)
+
+    # --- exported modules: a first run lowers the module built at install instead of tracing the function ---
+    def _export_path(self, args) -> str | None:
+        if not self.poly or not self.enabled:
+            return None
+        sig = []
+        for i, a in enumerate(args):
+            leaves, tree = jax.tree_util.tree_flatten(a)
+            shapes = [tuple(getattr(x, "shape", ())) for x in leaves]
+            dtypes = [str(getattr(x, "dtype", type(x).__name__)) for x in leaves]
+            sig.append((str(tree), tuple((("*",) + sh[1:] if i in self.poly and sh else sh, dt)
+                                         for sh, dt in zip(shapes, dtypes))))
+        key = hashlib.sha256(repr((self.name, tuple(sig), export_key())).encode()).hexdigest()[:40]
+        return os.path.join(EXPORTS, key + ".stablehlo")
+
+    def _lower(self, args):
+        """``self.fn`` lowered for ``args`` (arrays or shapes): from its exported module where one was built
+        for this brdffit and jax (tracing skipped: 0.3-1 s a function), else traced."""
+        path = self._export_path(args)
+        if path is not None and os.path.exists(path):
+            try:
+                from jax import export
+
+                with open(path, "rb") as f:
+                    exported = export.deserialize(bytearray(f.read()))
+                return jax.jit(exported.call).lower(*args)
+            except Exception:  # noqa: BLE001 - stale, truncated or not matching: traced as usual
+                pass
+        return self.fn.lower(*args)
+
+    def _export(self, shaped) -> None:
+        """Trace with symbolic leading axes for the ``poly`` arguments and write the module (build mode)."""
+        path = self._export_path(shaped)
+        if path is None:
+            return
+        _KEPT.add(os.path.basename(path))
+        if os.path.exists(path):
+            _BUILT.append((self.name, "current"))
+            return
+        from jax import export
+
+        from .atomic import write_bytes
+
+        dims = dict(zip(self.poly, export.symbolic_shape(", ".join(f"a{i}" for i in self.poly))))  # one scope
+        args = []
+        for i, a in enumerate(shaped):
+            if i in dims:
+                a = jax.tree_util.tree_map(
+                    lambda x, n=dims[i]: jax.ShapeDtypeStruct((n,) + tuple(x.shape[1:]), x.dtype)
+                    if getattr(x, "shape", ()) else x, a)
+            args.append(a)
+        try:
+            blob = export.export(self.fn, platforms=["cpu"])(*args).serialize()
+        except Exception as e:  # noqa: BLE001 - a function that needs concrete sizes: first runs trace it
+            _BUILT.append((self.name, f"not exported: {type(e).__name__}"))
+            return
+        os.makedirs(EXPORTS, exist_ok=True)
+        write_bytes(path, bytes(blob))
+        _BUILT.append((self.name, "exported"))
 
     def _path(self, sig) -> str | None:
         root = folder() if self.enabled else None
@@ -184,7 +281,7 @@ class cached:
     def _load_or_compile(self, sig, args, ahead: bool = False):
         path = self._path(sig)
         if path is None:
-            return self.fn.lower(*args).compile(self.options or None) if ahead or self.options else self.fn
+            return self._lower(args).compile(self.options or None) if ahead or self.options else self.fn
         from jax.experimental import serialize_executable as se
 
         try:
@@ -201,7 +298,7 @@ class cached:
             pass
         except Exception:  # noqa: BLE001 - truncated, corrupt, or from another build: replaced below
             pass
-        return self._compile(self.fn.lower(*args), path, self.options)
+        return self._compile(self._lower(args), path, self.options)
 
     @staticmethod
     def _compile(lowered, path, options=None):
@@ -250,3 +347,4 @@ def jit(name: str, static_argnames=(), enabled=lambda static: True):
 def _static_key(v):
     name = getattr(v, "name", None)
     return f"model:{name}" if name is not None and hasattr(v, "params") else repr(v)
+

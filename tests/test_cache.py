@@ -5,10 +5,11 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from conftest import ROOT
 
-from brdffit import aot, io, synth
+from brdffit import aot, io, prebuild, synth
 
 
 @pytest.fixture(scope="module")
@@ -114,3 +115,28 @@ def test_old_builds_are_removed_and_the_last_ones_kept(tmp_path, sample_file):
     new = [n for n in left if not n.startswith("old")]
     assert len(left) == aot.KEEP and [n for n in left if n.startswith("old")] == ["old3", "old4", "old5"], left
     assert len(new) == 1 and len(list((ex / new[0]).iterdir())) >= 3  # this build's scan, solve and summary
+
+
+def test_first_run_compiles_the_exported_modules_without_tracing(tmp_path, sample_file, monkeypatch):
+    """Modules exported at install (python -m brdffit.aot) spare a first run the tracing of its functions (0.3-1 s
+    each) and give the same fit; a corrupt module is traced around, quietly."""
+    exports = tmp_path / "exported"
+    monkeypatch.setattr(aot, "EXPORTS", str(exports))
+    done = prebuild.build(models=["cook_torrance"], channels=(3,))
+    assert sorted(how for _, how in done) == ["exported"] * 3, done  # scan, solve, summary
+    assert [how for _, how in prebuild.build(models=["cook_torrance"], channels=(3,))] == ["current"] * 3
+    monkeypatch.setenv("BRDFFIT_EXPORTS", str(exports))
+    out, err, code = _fit(sample_file, tmp_path / "a.json", tmp_path / "cache-a")
+    assert code == 0, err
+    assert "Finished tracing solve" not in err and _compiles(err) >= 3, err
+    monkeypatch.setenv("BRDFFIT_EXPORTS", str(tmp_path / "none"))
+    _, err_b, code = _fit(sample_file, tmp_path / "b.json", tmp_path / "cache-b")
+    assert code == 0 and "Finished tracing solve" in err_b
+    np.testing.assert_allclose(_x(tmp_path / "a.json"), _x(tmp_path / "b.json"), rtol=1e-12, atol=1e-15)
+    for f in exports.iterdir():
+        f.write_bytes(b"garbage")
+    monkeypatch.setenv("BRDFFIT_EXPORTS", str(exports))
+    _, err_c, code = _fit(sample_file, tmp_path / "c.json", tmp_path / "cache-c")
+    assert code == 0 and "Finished tracing solve" in err_c
+    assert "warn" not in err_c.lower().replace("jax_log_compiles", "")
+    assert _x(tmp_path / "c.json") == _x(tmp_path / "b.json")

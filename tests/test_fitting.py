@@ -296,3 +296,17 @@ def test_cli_too_few_samples(tmp_path):
     f.write_text("theta_i,phi_i,theta_o,phi_o,value\n10,0,20,180,0.3\n20,0,30,180,0.3\n30,0,40,180,0.4\n")
     r = run_cli("fit", f, "--model", "ggx", "-o", tmp_path / "fit.json")
     assert r.returncode == 2 and "too few for the 4 parameters" in r.stderr and "few.csv" in r.stderr
+
+
+@pytest.mark.parametrize("model", ["ggx_conductor", "beckmann_conductor", "ashikhmin_shirley", "lambert+ggx_conductor"])
+def test_single_channel_models_with_a_surrogate_fit(model):
+    """One channel (a luminance or single-wavelength measurement) of a conductor: the scan's Gram form was given
+    the per-channel basis (N, 1) and every such fit stopped with a TypeError in a matrix product."""
+    from brdffit import sweep
+
+    truth = sweep.random_truth(model, np.random.default_rng(3), n_channels=1)
+    s, _ = synth.generate(model, truth, "hemisphere", seed=0, n=400, noise=synth.Instrument(gain=0.01, floor=1e-3))
+    r = fitting.fit(s, model)
+    assert r.converged, r.message
+    shape = [k for k, v in truth.items() if np.ndim(v) == 0]
+    assert shape and all(r.params[k] == pytest.approx(float(truth[k]), rel=0.05) for k in shape), (truth, r.params)

@@ -62,3 +62,16 @@ class Solution(NamedTuple):
     cost: jnp.ndarray
     steps: jnp.ndarray
     result: jnp.ndarray
+
+
+def _register_for_export() -> None:
+    """Exported modules (brdffit.aot) return Solutions: jax.export must know how to write the tuple."""
+    from jax import export
+
+    try:
+        export.register_namedtuple_serialization(Solution, serialized_name="brdffit.Solution")
+    except ValueError:  # registered already (a reload)
+        pass
+
+
+_register_for_export()

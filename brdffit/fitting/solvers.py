@@ -95,14 +95,14 @@ def solve_fn(spec: Spec, method: str, max_steps: int, batched: bool = False, con
         fn = jax.vmap(fn, in_axes=(0, 0))
     # batches may arrive sharded over devices: those are traced as usual, not exported
     return cached(f"solve/{spec.key}/{method}/{max_steps}/{continuation}", jax.jit(fn),
-                  enabled=is_builtin(spec.model) and not batched)
+                  enabled=is_builtin(spec.model) and not batched, poly=(0, 1))
 
 
 @functools.lru_cache(maxsize=None)
 def summary_fn(spec: Spec):
     """The uncertainty summary at x (:func:`~.uncertainty.summary`): one compiled call."""
     return cached(f"summary/{spec.key}", jax.jit(lambda x, d, has_sigma: summary(spec, x, d, has_sigma)),
-                  enabled=is_builtin(spec.model))
+                  enabled=is_builtin(spec.model), poly=(1,))
 
 
 @functools.lru_cache(maxsize=None)
@@ -121,7 +121,8 @@ def scan_fn(spec: Spec):
         fn = jax.jit(lambda xs, d: varpro.scan_costs(spec, xs[:, idx], d))
     else:
         fn = jax.jit(jax.vmap(one, in_axes=(0, None)))
-    return cached(f"scan/{spec.key}/{project}", fn, enabled=is_builtin(spec.model))
+    # exported for any number of rows; the candidates' count is the model's own (the scan's blocks depend on it)
+    return cached(f"scan/{spec.key}/{project}", fn, enabled=is_builtin(spec.model), poly=(1,))
 
 
 _MAPPED: dict = {}

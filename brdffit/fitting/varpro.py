@@ -200,6 +200,8 @@ def scan_costs(spec: Spec, thetas, d):
 
     def one(t):
         b0, bt = offset_and_basis(spec, t, d)
+        if b0.ndim == 2:  # a per-channel basis of one channel (a conductor's eta, k) is a shared one
+            b0, bt = b0[:, 0], bt[..., 0]
         gram, rhs, const = _gram(bt, b0, d)
         cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
         cost = jnp.einsum("ck,ckl,cl->c", cols, gram, cols) - 2.0 * jnp.sum(rhs * cols, -1) + const

@@ -1,0 +1,85 @@
+"""Build the exported StableHLO modules of the built-in models' fit functions, once, at install.
+
+``python -m brdffit.prebuild`` (``scripts/setup.sh`` runs it) sets up, for every
+built-in model and sum of :mod:`brdffit.sweep`, with 1 and 3 channels, what a
+default fit prepares first (the scan, the solve from one start, the summary, and
+the same for a surrogate) with :mod:`brdffit.aot` in build mode: each function
+is exported with symbolic sample and start counts instead of being compiled.  A
+first fit then lowers the stored module instead of tracing the function (see
+:mod:`brdffit.aot`).  About 1.5 minutes on 2 cores the first time; a second when
+every module is current.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import aot
+
+
+def build(models=None, channels=(1, 3), report=None) -> list:
+    """Export the functions a default fit of each built-in model (and sum of brdffit.sweep) calls first, for 1
+    and 3 channels, into ``aot.EXPORTS``; existing modules are kept, and after a whole build the modules of
+    other builds removed.  Returns (function, outcome) pairs."""
+    from .fitting.api import method_for
+    from .fitting.problem import Spec, prepare_data
+    from .fitting.search import prepare
+    from .fitting.solvers import summary_fn
+    from .models import get_model
+    from .samples import SampleSet
+    from .sweep import models as sweep_models
+
+    aot._BUILT.clear()
+    aot._KEPT.clear()
+    n = 600
+    z = np.linspace(0.2, 0.9, n)
+    dirs = np.stack([np.sqrt(1 - z * z), np.zeros(n), z], axis=1)
+    aot._BUILDING = True
+    try:
+        for name in models or sweep_models():
+            for c in channels:
+                samples = SampleSet(dirs, dirs[::-1].copy(), np.full((n, c), 0.1),
+                                    channels=("value",) if c == 1 else tuple(f"c{k}" for k in range(c)))
+                spec = Spec(get_model(name), c, "wls")
+                d_host = prepare_data(samples, "wls")
+                try:
+                    prepare(spec, d_host, 0, method_for(spec, "auto"), 200)
+                    summary_fn(spec).prepare(np.zeros(spec.layout.size), d_host, np.asarray(False))
+                except Exception as e:  # noqa: BLE001 - this model's first fits trace; the others still gain
+                    aot._BUILT.append((f"{name}/{c}", f"not exported: {type(e).__name__}: {e}"))
+                if report is not None:
+                    report(name, c)
+    finally:
+        aot._BUILDING = False
+    if models is None:  # a whole build: modules of other brdffit or jax builds go
+        try:
+            for e in os.scandir(aot.EXPORTS):
+                if e.name.endswith(".stablehlo") and e.name not in aot._KEPT:
+                    os.unlink(e.path)
+        except OSError:
+            pass
+    return list(aot._BUILT)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    t0 = time.perf_counter()
+    verbose = "-v" in argv
+    done = build(report=(lambda m, c: print(f"  {m} ({c} channel{'s' if c > 1 else ''})", flush=True))
+                 if verbose else None)
+    made = sum(1 for _, how in done if how == "exported")
+    kept = sum(1 for _, how in done if how == "current")
+    print(f"brdffit: {made} exported modules built, {kept} current, in {time.perf_counter() - t0:.0f} s "
+          f"({aot.EXPORTS}); {len(done) - made - kept} functions left to trace at first use", flush=True)
+    for name, how in done:
+        if how not in ("exported", "current") and verbose:
+            print(f"  {name}: {how}")
+    return 0
+
+
+if __name__ == "__main__":  # python -m brdffit.prebuild (scripts/setup.sh runs it)
+    sys.exit(main())
