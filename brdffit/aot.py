@@ -32,6 +32,7 @@ around, quietly.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -58,21 +59,27 @@ def _cpu_features() -> str:
     return platform.processor() or platform.machine()
 
 
-@functools.lru_cache(maxsize=1)
-def runtime_key() -> str:
-    """Everything an executable depends on besides its own function and arguments."""
+def _key(*parts: str) -> str:
+    """A hash of ``parts``, jax's and jaxlib's versions, float64 mode and brdffit's own source."""
     import jaxlib
 
     h = hashlib.sha256()
-    dev = jax.devices()[0]
-    for part in (jax.__version__, jaxlib.__version__, jax.default_backend(), dev.device_kind, str(len(jax.devices())),
-                 _cpu_features(), os.environ.get("XLA_FLAGS", ""), str(jax.config.jax_enable_x64)):
+    for part in (jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64), *parts):
         h.update(part.encode())
         h.update(b"\0")
     for p in sorted(Path(__file__).parent.rglob("*.py")):
         h.update(str(p.relative_to(Path(__file__).parent)).encode())
         h.update(p.read_bytes())
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def runtime_key() -> str:
+    """Everything an executable depends on besides its own function and arguments: :func:`_key` and the device,
+    the CPU's features and ``XLA_FLAGS``."""
+    dev = jax.devices()[0]
+    return _key(jax.default_backend(), dev.device_kind, str(len(jax.devices())), _cpu_features(),
+                os.environ.get("XLA_FLAGS", ""))
 
 
 def signature(args) -> tuple:
@@ -118,26 +125,29 @@ def _touch(current: str) -> None:
         pass
 
 
-#: exported StableHLO modules of the built-in models' fit functions, built at install (``python -m brdffit.aot``,
+#: exported StableHLO modules of the built-in models' fit functions, built at install (``python -m brdffit.prebuild``,
 #: run by scripts/setup.sh): portable (no CPU or device in their key), each serves every sample count
 EXPORTS = os.environ.get("BRDFFIT_EXPORTS") or str(Path(__file__).parent / "_exported")
-_BUILDING = False
-_BUILT: list = []
-_KEPT: set = set()
+#: while :func:`building` runs: (function name, outcome, module file name) of each function prepared
+_BUILT: list | None = None
+
+
+@contextlib.contextmanager
+def building():
+    """Build mode: :meth:`cached.prepare` exports its function (symbolic leading axes) instead of compiling it.
+    Yields the list of (function name, outcome, module file name) it fills."""
+    global _BUILT
+    _BUILT = []
+    try:
+        yield _BUILT
+    finally:
+        _BUILT = None
 
 
 @functools.lru_cache(maxsize=1)
 def export_key() -> str:
-    """What an exported module depends on: jax, jaxlib, float64 mode and brdffit's source."""
-    import jaxlib
-
-    h = hashlib.sha256()
-    for part in (jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64)):
-        h.update(part.encode() + b"\0")
-    for p in sorted(Path(__file__).parent.rglob("*.py")):
-        h.update(str(p.relative_to(Path(__file__).parent)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
+    """What an exported module depends on: :func:`_key` alone (no device: StableHLO is portable)."""
+    return _key()
 
 
 _POOL = None
@@ -163,8 +173,8 @@ class cached:
     (or no cache folder) leaves it a plain jitted function.  ``options`` are
     XLA options for this function's compilation alone (part of its key).
     ``poly`` are the positions of the arguments whose leading axis (samples,
-    starts) may be any size: their exported module (:func:`build`) serves every
-    size, and a first run compiles it without tracing.
+    starts) may be any size: their exported module (:mod:`brdffit.prebuild`)
+    serves every size, and a first run compiles it without tracing.
     """
 
     def __init__(self, name: str, fn, enabled: bool = True, options: dict | None = None, poly: tuple = ()):
@@ -202,7 +212,7 @@ class cached:
             shaped = jax.tree_util.tree_map(
                 lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
                 if hasattr(a, "shape") else a, args)
-            if _BUILDING:
+            if _BUILT is not None:
                 self._export(shaped)
                 return
             path = self._path(sig)
@@ -246,9 +256,9 @@ class cached:
         path = self._export_path(shaped)
         if path is None:
             return
-        _KEPT.add(os.path.basename(path))
+        file = os.path.basename(path)
         if os.path.exists(path):
-            _BUILT.append((self.name, "current"))
+            _BUILT.append((self.name, "current", file))
             return
         from jax import export
 
@@ -265,11 +275,11 @@ class cached:
         try:
             blob = export.export(self.fn, platforms=["cpu"])(*args).serialize()
         except Exception as e:  # noqa: BLE001 - a function that needs concrete sizes: first runs trace it
-            _BUILT.append((self.name, f"not exported: {type(e).__name__}"))
+            _BUILT.append((self.name, f"not exported: {type(e).__name__}", file))
             return
         os.makedirs(EXPORTS, exist_ok=True)
         write_bytes(path, bytes(blob))
-        _BUILT.append((self.name, "exported"))
+        _BUILT.append((self.name, "exported", file))
 
     def _path(self, sig) -> str | None:
         root = folder() if self.enabled else None
@@ -347,4 +357,3 @@ def jit(name: str, static_argnames=(), enabled=lambda static: True):
 def _static_key(v):
     name = getattr(v, "name", None)
     return f"model:{name}" if name is not None and hasattr(v, "params") else repr(v)
-

@@ -120,6 +120,10 @@ def _bounds(layout: Layout, kinds: tuple):
     return lo, hi, log
 
 
+#: XLA options of the log-probability (see :func:`_logprob_fn`)
+NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 @functools.lru_cache(maxsize=None)
 def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
     """Jitted ``(thetas (W, D), data, s0, n_used) -> log p (W,)``; cached per spec and options."""
@@ -153,9 +157,6 @@ def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
     return cached(f"mcmc/logprob/{spec.key}/{noise_scale}/{likelihood}/{','.join(kinds)}",
                   jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model),
                   options=NO_YNN)
-
-
-NO_YNN = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 @functools.lru_cache(maxsize=None)

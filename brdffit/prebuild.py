@@ -33,13 +33,10 @@ def build(models=None, channels=(1, 3), report=None) -> list:
     from .samples import SampleSet
     from .sweep import models as sweep_models
 
-    aot._BUILT.clear()
-    aot._KEPT.clear()
     n = 600
     z = np.linspace(0.2, 0.9, n)
     dirs = np.stack([np.sqrt(1 - z * z), np.zeros(n), z], axis=1)
-    aot._BUILDING = True
-    try:
+    with aot.building() as built:
         for name in models or sweep_models():
             for c in channels:
                 samples = SampleSet(dirs, dirs[::-1].copy(), np.full((n, c), 0.1),
@@ -50,19 +47,18 @@ def build(models=None, channels=(1, 3), report=None) -> list:
                     prepare(spec, d_host, 0, method_for(spec, "auto"), 200)
                     summary_fn(spec).prepare(np.zeros(spec.layout.size), d_host, np.asarray(False))
                 except Exception as e:  # noqa: BLE001 - this model's first fits trace; the others still gain
-                    aot._BUILT.append((f"{name}/{c}", f"not exported: {type(e).__name__}: {e}"))
+                    built.append((f"{name}/{c}", f"not exported: {type(e).__name__}: {e}", None))
                 if report is not None:
                     report(name, c)
-    finally:
-        aot._BUILDING = False
     if models is None:  # a whole build: modules of other brdffit or jax builds go
+        kept = {file for _, how, file in built if how in ("exported", "current")}
         try:
             for e in os.scandir(aot.EXPORTS):
-                if e.name.endswith(".stablehlo") and e.name not in aot._KEPT:
+                if e.name.endswith(".stablehlo") and e.name not in kept:
                     os.unlink(e.path)
         except OSError:
             pass
-    return list(aot._BUILT)
+    return [(name, how) for name, how, _ in built]
 
 
 def main(argv=None) -> int:

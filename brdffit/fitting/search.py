@@ -206,8 +206,7 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
     p = spec.layout.size
     rows = _row_shapes(d_host)
     if spec.model.surrogate is not None:
-        sur = Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
-        prepare(sur, d_host, max_steps=max_steps)
+        prepare(surrogate_spec(spec), d_host, max_steps=max_steps)
         n_cand = scan_width(spec)  # the starts mapped from the surrogate, and restart()'s scan, padded alike
     elif spec.loss not in LINEAR_LOSSES and can_project(Spec(spec.model, spec.n_channels, "wls")):
         prepare(Spec(spec.model, spec.n_channels, "wls"), d_host, max_steps=max_steps)

@@ -68,7 +68,8 @@ def colour_bounds(spec: Spec) -> tuple[np.ndarray, np.ndarray]:
 
 def offset_and_basis(spec: Spec, theta, d):
     """The model at theta with the projected parameters at 0, and its derivative in each of them: the
-    offset B0 (N[, C]) and the basis rows B (K, N[, C]) of f = B0 + sum_k c_k B_k.
+    offset B0 (N[, C]) and the basis rows B (K, N[, C]) of f = B0 + sum_k c_k B_k; (N) and (K, N), shared by
+    the channels, unless a parameter that is not projected is per channel (and there are several channels).
 
     f is affine in the projected parameters, so the basis is the forward derivative
     at 0: one evaluation carrying K tangents (the lobe's shape, D G, is computed once
@@ -91,7 +92,10 @@ def offset_and_basis(spec: Spec, theta, d):
         return spec.model.eval_soa(p, d["ix"], d["iy"], d["iz"], d["ox"], d["oy"], d["oz"])
 
     zero = jnp.zeros(k, theta.dtype)
-    return jax.vmap(lambda t: jax.jvp(f, (zero,), (t,)), out_axes=(None, 0))(jnp.eye(k, dtype=theta.dtype))
+    b0, bt = jax.vmap(lambda t: jax.jvp(f, (zero,), (t,)), out_axes=(None, 0))(jnp.eye(k, dtype=theta.dtype))
+    if not sp.channel_theta and b0.ndim == 2:  # one channel's own basis (a conductor's eta, k) is the shared one
+        b0, bt = b0[:, 0], bt[..., 0]
+    return b0, bt
 
 
 def patterns(k: int) -> np.ndarray:
@@ -200,8 +204,6 @@ def scan_costs(spec: Spec, thetas, d):
 
     def one(t):
         b0, bt = offset_and_basis(spec, t, d)
-        if b0.ndim == 2:  # a per-channel basis of one channel (a conductor's eta, k) is a shared one
-            b0, bt = b0[:, 0], bt[..., 0]
         gram, rhs, const = _gram(bt, b0, d)
         cols = jax.vmap(lambda g, r, c0: box_lstsq(g, r, c0, lo, hi, pats))(gram, rhs, const)  # (C, K)
         cost = jnp.einsum("ck,ckl,cl->c", cols, gram, cols) - 2.0 * jnp.sum(rhs * cols, -1) + const
