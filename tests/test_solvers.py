@@ -63,6 +63,17 @@ def test_lm_solves_rosenbrock_from_the_textbook_start():
     assert float(sol.cost) < 1e-20 and RESULTS(int(sol.result)).converged
 
 
+def test_lm_does_not_call_a_creeping_stop_converged():
+    """A heavily damped solve along a curved valley (Rosenbrock scaled by 1e4, from (0.5, -1)) took tiny steps
+    and passed the cost-reduction test 5.8e6 above the optimum, reported as converged.  The Gauss-Newton model
+    there still promises most of the cost: the damping is reset, and a solve that cannot finish says so."""
+    fun = lambda x: jnp.stack([1e4 * (x[1] - x[0] ** 2), 1.0 - x[0]])  # noqa: E731
+    sol = jax.jit(lambda x0: levenberg_marquardt(fun, x0, -jnp.full(2, 5.0), jnp.array([5.0, 25.0]),
+                                                 max_steps=200))(jnp.array([0.5, -1.0]))
+    assert float(sol.cost) > 1.0  # not solved in 200 steps ...
+    assert not RESULTS(int(sol.result)).converged  # ... and not called converged
+
+
 def test_lm_stops_on_a_bound_and_reports_why():
     """min (x - 3)^2 + (y + 1)^2 over x <= 2, y >= 0: the optimum is the corner (2, 0), reached exactly."""
     fun = lambda x: jnp.stack([x[0] - 3.0, x[1] + 1.0])  # noqa: E731
@@ -101,7 +112,7 @@ def test_fit_result_maps_the_solver_status_for_every_backend():
 def test_solver_state_is_named():
     from brdffit.fitting.lm import LMState
 
-    assert LMState._fields == ("x", "cost", "g", "a", "aux", "lam", "nu", "result", "step")
+    assert LMState._fields == ("x", "cost", "g", "a", "aux", "lam", "nu", "result", "step", "reset")
 
 
 def _import_graph():

@@ -52,29 +52,55 @@ def threads() -> int:
 _POOL: dict = {}
 
 
+class Parts(tuple):
+    """A chunk's data already cut into :func:`_ways` slices of its sets and put on the device, one per thread:
+    :func:`_split` hands each thread its own (slicing one device array per call and array measured 0.4 ms each,
+    88 of them for 100 sets: a tenth of the batch)."""
+
+
+def _ways(n: int) -> int:
+    """Slices of ``n`` sets :func:`_split` runs side by side: :func:`threads`, or two halves where that does not
+    divide ``n``, or one call when ``n`` is odd."""
+    k = threads()
+    if n % k:
+        k = 2 if k > 1 and n % 2 == 0 else 1
+    return k
+
+
+def _slices(tree, k: int) -> list:
+    n = len(jax.tree_util.tree_leaves(tree)[0])
+    m = n // k
+    return [jax.tree_util.tree_map(lambda a, i=i: a[i * m:(i + 1) * m] if np.ndim(a) else a, tree) for i in range(k)]
+
+
+def put(tree) -> Parts:
+    """``tree`` (host arrays stacked along the set axis) on the device, as the slices :func:`_split` uses."""
+    n = len(jax.tree_util.tree_leaves(tree)[0])
+    return Parts(jax.device_put(part) for part in _slices(tree, _ways(n)))
+
+
 def _split(fn, *args):
-    """``fn`` (a compiled function mapped over the leading, set axis) on :func:`threads` equal slices of the
-    sets at once, one thread each, the results joined.
+    """``fn`` (a compiled function mapped over the leading, set axis) on :func:`_ways` equal slices of the
+    sets at once, one thread each, the results joined; an argument given as :class:`Parts` is sliced already.
 
     Measured on 64 cook_torrance sets of 2,560 x 3 values on this 2-core machine: the solve of all 64 in one call
     took 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
     over the cores; the many small steps of an iterative solve run on one, so independent sets are run side by
-    side.  A chunk whose size the thread count does not divide runs as two halves, or as one call when odd.
+    side.
     """
-    n = len(jax.tree_util.tree_leaves(args)[0])
-    k = threads()
-    if n % k:  # the sets do not divide evenly: two halves where they do
-        k = 2 if k > 1 and n % 2 == 0 else 1
+    plain = [a for a in args if not isinstance(a, Parts)]
+    k = _ways(len(jax.tree_util.tree_leaves(plain)[0])) if plain else len(args[0])
+    cut = [a if isinstance(a, Parts) else _slices(a, k) for a in args]
+    if any(len(c) != k for c in cut):  # pragma: no cover - Parts are made by put() for the same sets
+        raise ValueError("batch: data slices do not match the sets")
     if k == 1:
-        return fn(*args)
+        return fn(*(c[0] for c in cut))
     pool = _POOL.get(k)
     if pool is None:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = _POOL[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="brdffit-batch")
-    m = n // k
-    parts = [jax.tree_util.tree_map(lambda a, i=i: a[i * m:(i + 1) * m] if np.ndim(a) else a, args) for i in range(k)]
-    outs = list(pool.map(lambda part: jax.tree_util.tree_map(np.asarray, fn(*part)), parts))
+    outs = list(pool.map(lambda i: jax.tree_util.tree_map(np.asarray, fn(*(c[i] for c in cut))), range(k)))
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
 
 
@@ -199,7 +225,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
             datas = [prepare_data(s, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale) for s in group]
             stacked = _stack(datas)
-            dev = jax.device_put(stacked) if sharding is None else None  # once for the solves and the summary
+            dev = put(stacked) if sharding is None else None  # once for the solves and the summary
             outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev)
             has_sigma = np.array([s.sigma is not None for s in group])
             xs = np.stack([o.x for o in outs])

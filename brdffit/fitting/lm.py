@@ -26,11 +26,16 @@ import jax.numpy as jnp
 from .linalg import spd_solve
 from .solution import RESULTS, Solution
 
+#: damping at the start, relative to diag(J'J)
+LAMBDA_0 = 1e-3
 #: damping beyond which no step can lower the cost at this precision
 LAMBDA_MAX = 1e16
 #: at a stall, the residual this close to orthogonal to every free Jacobian column (the cosine of MINPACK's
 #: gtol test, scale-free and blind to directions the data do not determine) means "stationary"
 STATIONARY = 1e-5
+#: a cost-reduction stop where the Gauss-Newton model at the point still promises more than this fraction of the
+#: cost is creeping, not converged (a heavily damped step along a flat ridge): the damping is reset, once
+RIDGE = 1e-6
 
 
 class LMState(NamedTuple):
@@ -45,6 +50,7 @@ class LMState(NamedTuple):
     nu: jnp.ndarray  #: growth factor of the damping after a rejected step
     result: jnp.ndarray  #: a RESULTS code; RUNNING until a test ends the loop
     step: jnp.ndarray  #: steps taken; 0 until the start itself has been evaluated
+    reset: jnp.ndarray  #: whether the damping has been reset after a creeping cost-reduction stop
 
 
 def _evaluate(fun, x, args):
@@ -127,19 +133,31 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         informative = col > 1e-8 * jnp.max(col, initial=0.0)
         cosine = jnp.where(informative, g_free / jnp.maximum(col * jnp.sqrt(2.0 * c), 1e-300), 0.0)
         stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
+        # the cost-reduction test also passes for a tiny step of a heavily damped solve creeping along a flat
+        # ridge (measured: ward on in-plane data stopped 4% above its optimum, or not, by rounding).  There the
+        # undamped model still promises a real decrease: reset the damping and go on, once; a second such stop
+        # ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not converged).
+        free_at = ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
+        gn = _solve(a, g, free_at, 0.0)
+        promised = -(g @ gn) - 0.5 * gn @ (a @ gn)
+        creeping = small_f & ~s.reset & (promised > RIDGE * c)
+        small_f = small_f & ~creeping
+        lam = jnp.where(creeping, LAMBDA_0, lam)
+        nu = jnp.where(creeping, 2.0, nu)
+        reset = s.reset | creeping
         n = s.step + 1
         result = jnp.select(
             [first & ~jnp.isfinite(cost_new), small_g, small_f, small_x, stalled & stationary, stalled,
              n >= max_steps + 1],
             [RESULTS.NONFINITE, RESULTS.GTOL, RESULTS.FTOL, RESULTS.XTOL, RESULTS.PRECISION, RESULTS.STALLED,
              RESULTS.MAX_STEPS], RESULTS.RUNNING)
-        return LMState(x, c, g, a, aux, lam, nu, result, n)
+        return LMState(x, c, g, a, aux, lam, nu, result, n, reset)
 
     zeros = lambda sd: jnp.zeros(sd.shape, sd.dtype)  # noqa: E731
     p = x0.shape[0]
     init = LMState(x0, jnp.zeros((), x0.dtype), jnp.zeros(p, x0.dtype), jnp.zeros((p, p), x0.dtype),
-                   jax.tree_util.tree_map(zeros, shapes[1]), jnp.asarray(1e-3, x0.dtype),
-                   jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0))
+                   jax.tree_util.tree_map(zeros, shapes[1]), jnp.asarray(LAMBDA_0, x0.dtype),
+                   jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0), jnp.asarray(False))
     end = jax.lax.while_loop(lambda s: s.result == RESULTS.RUNNING, body, init)
     sol = Solution(end.x, end.cost, jnp.maximum(end.step - 1, 0), end.result)
     return (sol, end.aux) if has_aux else sol

@@ -451,15 +451,6 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         tried.append(second[0])
         second_won = costs[-1] < before * (1.0 - SAME)
 
-    # a solve stopped by the cost-reduction test may be creeping along a flat ridge to a bound (ward on in-plane
-    # data: whether it stopped 4% above the optimum measured to depend on rounding): once, solve again from where
-    # it stopped, the solver's damping reset; kept only where that solve converged too
-    b = int(np.argmin(costs))
-    if RESULTS(int(results[b])) == RESULTS.FTOL:
-        run(xs[b])
-        if not RESULTS(int(results[-1])).converged:
-            for lst in (xs, costs, steps, results):
-                lst.pop()
     best = float(min(costs))
     escalated = False
     if _unexplained(spec, samples, best) or second_won or not np.isfinite(best) or not settled():
