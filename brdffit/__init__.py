@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import os
 
-import jax
+from ._deferred import configure
 
-jax.config.update("jax_enable_x64", True)
+configure()
+
+
 
 
 def _cache_root() -> str | None:

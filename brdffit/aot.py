@@ -42,9 +42,8 @@ import shutil
 import threading
 from pathlib import Path
 
-import jax
-
-from . import _cache_root
+from . import _cache_root, xrt
+from ._deferred import jax
 
 
 def _cpu_features() -> str:
@@ -59,12 +58,10 @@ def _cpu_features() -> str:
     return platform.processor() or platform.machine()
 
 
-def _key(*parts: str) -> str:
-    """A hash of ``parts``, jax's and jaxlib's versions, float64 mode and brdffit's own source."""
-    import jaxlib
-
+def _digest(*parts: str) -> str:
+    """A hash of ``parts`` and of brdffit's own source."""
     h = hashlib.sha256()
-    for part in (jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64), *parts):
+    for part in parts:
         h.update(part.encode())
         h.update(b"\0")
     for p in sorted(Path(__file__).parent.rglob("*.py")):
@@ -73,13 +70,24 @@ def _key(*parts: str) -> str:
     return h.hexdigest()
 
 
+def _key(*parts: str) -> str:
+    """A hash of ``parts``, jax's and jaxlib's versions, float64 mode and brdffit's own source."""
+    import jaxlib
+
+    return _digest(jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64), *parts)
+
+
 @functools.lru_cache(maxsize=1)
 def runtime_key() -> str:
     """Everything an executable depends on besides its own function and arguments: :func:`_key` and the device,
-    the CPU's features and ``XLA_FLAGS``."""
+    the CPU's features and ``XLA_FLAGS``.  Before JAX is imported the same strings are read from jaxlib
+    (:func:`brdffit.xrt.runtime_parts`), so that a process that never imports JAX finds the same entries."""
+    local = (_cpu_features(), os.environ.get("XLA_FLAGS", ""))
+    parts = xrt.runtime_parts() if xrt.wanted() else None
+    if parts is not None:
+        return _digest(*parts, *local)
     dev = jax.devices()[0]
-    return _key(jax.default_backend(), dev.device_kind, str(len(jax.devices())), _cpu_features(),
-                os.environ.get("XLA_FLAGS", ""))
+    return _key(jax.default_backend(), dev.device_kind, str(len(jax.devices())), *local)
 
 
 def signature(args) -> tuple:
@@ -88,6 +96,12 @@ def signature(args) -> tuple:
     # dtype objects, not their names: str(dtype) was most of this function's time, on every call of a fit
     return tree, tuple((getattr(a, "shape", ()), a.dtype if hasattr(a, "dtype") else type(a).__name__,
                         bool(getattr(a, "weak_type", False))) for a in leaves)
+
+
+def to_device(tree):
+    """``tree`` on the device for the compiled calls of one fit (JAX's arrays), or as it is where JAX is not
+    imported (brdffit.xrt copies each call's arguments: for one fit of ordinary size cheaper than JAX's import)."""
+    return tree if xrt.wanted() else jax.device_put(tree)
 
 
 #: runtime folders kept: this build's and the three used most recently (another environment, the last release)
@@ -150,6 +164,17 @@ def export_key() -> str:
     return _key()
 
 
+#: run once before the first module is exported or read (a result type's serialization, registered with JAX)
+EXPORT_HOOKS: list = []
+_HOOKED: list = []
+
+
+def _export_ready() -> None:
+    while len(_HOOKED) < len(EXPORT_HOOKS):
+        EXPORT_HOOKS[len(_HOOKED)]()
+        _HOOKED.append(True)
+
+
 _POOL = None
 
 
@@ -177,17 +202,37 @@ class cached:
     serves every size, and a first run compiles it without tracing.
     """
 
-    def __init__(self, name: str, fn, enabled: bool = True, options: dict | None = None, poly: tuple = ()):
-        self.name, self.fn = name, fn
+    def __init__(self, name: str, fn=None, enabled: bool = True, options: dict | None = None, poly: tuple = (),
+                 build=None):
+        self.name, self._fn, self._build = name, fn, build  # build: makes fn (a jitted function) when first needed
         self.enabled = enabled
         self.poly = tuple(poly)
         self.options = dict(options or {})
         if self.options:
             self.name = f"{name}/xla:{sorted(self.options.items())}"
         self._calls: dict = {}
+        self._lite: dict = {}  # brdffit.xrt executables by their signature (None: not on disk)
         self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
 
+    @property
+    def fn(self):
+        """The jitted function (built on first use: building one imports JAX)."""
+        if self._fn is None:
+            self._fn = self._build()
+        return self._fn
+
     def __call__(self, *args):
+        if xrt.wanted() and self.enabled:
+            lite = self._lite_call(args)
+            if lite is not None:
+                try:
+                    return lite(*args)
+                except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
+                    self._lite[xrt.signature(args)] = None
+        return self._jax_call(args)(*args)
+
+    def _jax_call(self, args):
+        """JAX's executable for ``args``: from memory, from disk, or compiled."""
         sig = signature(args)
         call = self._calls.get(sig)
         if call is None:
@@ -197,16 +242,59 @@ class cached:
                     call = self._calls[sig] = self._load_or_compile(sig, args)
         if not callable(call):  # a future from prepare()
             call = self._calls[sig] = call.result()
-        return call(*args)
+        return call
+
+    # --- without JAX: entries of brdffit.xrt beside the executables, for a process that has not imported it ---
+    def _lite_path(self, sig) -> str | None:
+        root = folder() if self.enabled else None
+        if root is None:
+            return None
+        key = hashlib.sha256(repr(("xrt", self.name, sig, runtime_key())).encode()).hexdigest()[:40]
+        return os.path.join(root, key + ".xrt")
+
+    def _lite_call(self, args):
+        sig = xrt.signature(args)
+        call = self._lite.get(sig, False)
+        if call is False:
+            path = self._lite_path(sig)
+            call = self._lite[sig] = xrt.load(path) if path is not None and os.path.exists(path) else None
+        elif call is not None and not callable(call):  # a future from prepare()
+            call = self._lite[sig] = call.result()
+        return call
+
+    def _lite_bad(self, args) -> bool:
+        """Whether this process found an xrt entry for ``args`` that it could not load."""
+        path = self._lite_path(xrt.signature(args)) if self._lite else None
+        return path is not None and self._lite.get(xrt.signature(args), False) is None and os.path.exists(path)
+
+    def _write_lite(self, compiled, args) -> None:
+        """Write the xrt entry of a freshly compiled executable (a loaded one, serialized again, would lack its
+        machine code: measured, XLA then fails on a missing function)."""
+        path = self._lite_path(xrt.signature(args))
+        blob = xrt.entry(compiled, args) if path is not None else None
+        if blob is not None:
+            from .atomic import write_bytes
+
+            try:
+                write_bytes(path, blob)
+            except OSError:  # a read-only cache: JAX serves later runs
+                pass
 
     def resolve(self, *args):
         """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
         calls) skips the signature lookup of each call (measured 65 us a call)."""
-        self(*args)
-        return self._calls[signature(args)]
+        return self._jax_call(args)
 
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
+        if xrt.wanted() and self.enabled and _BUILT is None:
+            sig = xrt.signature(args)
+            path = self._lite_path(sig)
+            if sig in self._lite:
+                return
+            if path is not None and os.path.exists(path):
+                self._lite[sig] = _pool().submit(xrt.load, path)
+                return
         sig = signature(args)
         if sig not in self._calls:
             shaped = jax.tree_util.tree_map(
@@ -220,7 +308,7 @@ class cached:
                 self._calls[sig] = _pool().submit(self._load_or_compile, sig, shaped, True)
             else:  # trace and lower here (Python: the GIL), compile there (XLA: two at a time)
                 lowered = self._lower(shaped)
-                self._calls[sig] = _pool().submit(self._compile, lowered, path, self.options)
+                self._calls[sig] = _pool().submit(self._compile_for, lowered, path, shaped)
 
     # --- exported modules: a first run lowers the module built at install instead of tracing the function ---
     def _export_path(self, args) -> str | None:
@@ -244,6 +332,7 @@ class cached:
             try:
                 from jax import export
 
+                _export_ready()
                 with open(path, "rb") as f:
                     exported = export.deserialize(bytearray(f.read()))
                 return jax.jit(exported.call).lower(*args)
@@ -264,6 +353,7 @@ class cached:
 
         from .atomic import write_bytes
 
+        _export_ready()
         dims = dict(zip(self.poly, export.symbolic_shape(", ".join(f"a{i}" for i in self.poly))))  # one scope
         args = []
         for i, a in enumerate(shaped):
@@ -294,6 +384,8 @@ class cached:
             return self._lower(args).compile(self.options or None) if ahead or self.options else self.fn
         from jax.experimental import serialize_executable as se
 
+        if self._lite_bad(args):  # its xrt entry is corrupt: compiled again to write both (a loaded executable,
+            return self._compile_for(self._lower(args), path, args)  # serialized again, lacks its machine code)
         try:
             with open(path, "rb") as f:
                 payload, in_tree, out_tree, lapack = pickle.loads(f.read())
@@ -308,12 +400,11 @@ class cached:
             pass
         except Exception:  # noqa: BLE001 - truncated, corrupt, or from another build: replaced below
             pass
-        return self._compile(self._lower(args), path, self.options)
+        return self._compile_for(self._lower(args), path, args)
 
-    @staticmethod
-    def _compile(lowered, path, options=None):
-        """Compile, and keep the executable at ``path`` (None: nowhere)."""
-        compiled = lowered.compile(options or None)
+    def _compile_for(self, lowered, path, args):
+        """Compile, and keep the executable at ``path`` (None: nowhere) and its entry for brdffit.xrt beside it."""
+        compiled = lowered.compile(self.options or None)
         if path is not None:
             try:
                 from jax.experimental import serialize_executable as se
@@ -324,6 +415,8 @@ class cached:
                 lapack = "lapack" in compiled.as_text()
                 write_bytes(path, pickle.dumps((*se.serialize(compiled), lapack), protocol=pickle.HIGHEST_PROTOCOL))
                 _touch(os.path.dirname(path))
+                if not lapack:
+                    self._write_lite(compiled, args)
             except Exception:  # noqa: BLE001 - a read-only folder or an executable that cannot serialize: no cache
                 pass
         return compiled
@@ -345,7 +438,8 @@ def jit(name: str, static_argnames=(), enabled=lambda static: True):
             key = tuple(sorted((k, _static_key(v)) for k, v in static.items()))
             c = table.get(key)
             if c is None:
-                c = table[key] = cached(f"{name}/{key}", jax.jit(functools.partial(fn, **static)), enabled(static))
+                c = table[key] = cached(f"{name}/{key}", build=lambda: jax.jit(functools.partial(fn, **static)),
+                                        enabled=enabled(static))
             return c(*args)
 
         call.cache_clear = table.clear

@@ -13,9 +13,9 @@ reflection from the denser side (:func:`dielectric`, as Mitsuba 3's rough plasti
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from ._deferred import jnp
 from .safe import clamp01, safe_sqrt
 
 

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
-
+from ._deferred import jnp
 from .safe import safe_sqrt
 
 #: Floor of the cosines that appear in denominators (theta = 89.99999 deg).

@@ -30,13 +30,12 @@ import functools
 import math
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._deferred import jax, jnp
+from .aot import cached
 from .errors import BrdfError, OptionError
 from .fitting.problem import Spec, predict, prepare_data, residuals
-from .aot import cached
 from .models import Model, get_model, is_builtin
 from .params import Layout
 from .results import Chain, Posterior

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
-from jax.scipy.special import erfc
-
+from ._deferred import jnp, jsp_special
 from .geometry import Local
 from .safe import safe_exp_neg, safe_sqrt, tiny
 
@@ -57,7 +55,7 @@ def beckmann_lambda(x, y, cos, ax, ay):
     ok = r > tiny(r)
     a = cos / jnp.where(ok, r, 1.0)
     a = jnp.minimum(a, 30.0)  # Lambda(30) underflows to 0 in float64 already
-    lam = 0.5 * (safe_exp_neg(a * a) / (a * SQRT_PI) - erfc(a))
+    lam = 0.5 * (safe_exp_neg(a * a) / (a * SQRT_PI) - jsp_special.erfc(a))
     return jnp.where(ok, jnp.maximum(lam, 0.0), 0.0)
 
 

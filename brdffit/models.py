@@ -19,10 +19,10 @@ import functools
 import math
 from typing import Callable, Mapping, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 from . import fresnel, microfacet
+from ._deferred import jnp
 from .errors import BrdfError
 from .geometry import Local, local_frame
 from .safe import safe_div, safe_exp_neg, safe_pow

@@ -5,9 +5,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Mapping, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
+from ._deferred import jnp
 from .errors import BrdfError
 from .models import Model, as_param_arrays, get_model
 

@@ -19,10 +19,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._deferred import jax, jnp
 from .angles import to_angles, to_dirs
 from .models import Model, get_model, list_models
 from .params import Layout

@@ -140,3 +140,83 @@ def test_first_run_compiles_the_exported_modules_without_tracing(tmp_path, sampl
     assert code == 0 and "Finished tracing solve" in err_c
     assert "warn" not in err_c.lower().replace("jax_log_compiles", "")
     assert _x(tmp_path / "c.json") == _x(tmp_path / "b.json")
+
+
+# --- brdffit.xrt: a warm fit runs its executables through jaxlib alone, without importing JAX ---
+
+_PROBE = """
+import json, sys
+from brdffit import fitting, io
+r = fitting.fit(io.load_samples(sys.argv[1]), "cook_torrance")
+print(json.dumps({"jax": "jax" in sys.modules, "x": [float(v) for v in r.x], "cov": r.cov.tolist(),
+                  "converged": bool(r.converged), "message": r.message}))
+"""
+
+
+def _probe(sample, cache, **env):
+    env = {**os.environ, "BRDFFIT_CACHE_DIR": str(cache), **env}
+    env.pop("BRDFFIT_NO_CACHE", None)
+    p = subprocess.run([sys.executable, "-c", _PROBE, str(sample)], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.splitlines()[-1]), p.stderr
+
+
+def test_a_warm_fit_does_not_import_jax_and_equals_jax_exactly(tmp_path, sample_file):
+    cache = tmp_path / "cache"
+    first, _ = _probe(sample_file, cache)
+    assert first["jax"]  # nothing on disk yet: compiled by JAX, the entries written beside the executables
+    assert list(_build_folder(cache).glob("*.xrt"))
+    warm, err = _probe(sample_file, cache)
+    assert not warm["jax"], err  # every executable from disk, run by jaxlib alone
+    jax_path, _ = _probe(sample_file, cache, BRDFFIT_NO_XRT="1")
+    assert jax_path["jax"]
+    assert warm["x"] == jax_path["x"] == first["x"]  # bit for bit
+    assert np.array_equal(np.array(warm["cov"], float), np.array(jax_path["cov"], float), equal_nan=True)
+    assert warm["converged"] and warm["message"] == jax_path["message"]
+    assert "pjrt_client" not in err and "Traceback" not in err  # as quiet as JAX
+
+
+def test_a_corrupt_or_foreign_xrt_entry_is_replaced_quietly(tmp_path, sample_file):
+    cache = tmp_path / "cache"
+    want, _ = _probe(sample_file, cache)
+    entries = sorted(_build_folder(cache).glob("*.xrt"))
+    entries[0].write_bytes(b"garbage")
+    got, err = _probe(sample_file, cache)
+    assert got["jax"] and got["x"] == want["x"]  # that one call went to JAX ...
+    assert "warn" not in err.lower() and "Traceback" not in err  # ... quietly
+    assert entries[0].read_bytes() != b"garbage"  # and its entry was written again
+    again, _ = _probe(sample_file, cache)
+    assert not again["jax"] and again["x"] == want["x"]
+
+
+def test_xrt_runs_a_compiled_function_as_jax_does():
+    """Dict and named-tuple results, an argument the executable prunes, a Python bool and scalar: equal to the
+    JAX call bit for bit; arguments of another shape are refused (the caller goes to JAX)."""
+    import jax
+    import jax.numpy as jnp
+
+    from brdffit import xrt
+    from brdffit.fitting.solution import Solution
+
+    def f(x, d, flag, scale):
+        y = jnp.sin(x) @ d["m"] * scale
+        return {"s": Solution(y, jnp.sum(y), jnp.asarray(3), jnp.where(flag, 1, 2)), "t": (x * 2.0, flag)}
+
+    args = (np.linspace(0.0, 1.0, 5), {"m": np.arange(15.0).reshape(5, 3), "unused": np.zeros(4)}, True, 0.5)
+    compiled = jax.jit(f).lower(*args).compile()
+    want = jax.tree_util.tree_map(np.asarray, compiled(*args))
+    run = xrt.Executable(xrt.entry(compiled, args))
+    got = run(*args)
+    assert isinstance(got["s"], Solution) and isinstance(got["t"], tuple)
+    for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    with pytest.raises(xrt.Unusable):
+        run(np.zeros(4), *args[1:])
+
+
+def test_the_runtime_key_is_the_same_with_and_without_jax():
+    code = ("import sys; from brdffit import aot; k = aot.runtime_key(); assert 'jax' not in sys.modules; "
+            "import jax; aot.runtime_key.cache_clear(); print(k == aot.runtime_key())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr

@@ -12,9 +12,9 @@ import math
 import time
 from typing import Mapping, Sequence
 
-import jax
 import numpy as np
 
+from ..aot import to_device
 from ..errors import OptionError
 from ..models import Model, get_model
 from ..params import broadcast_channels
@@ -174,7 +174,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
     # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a call
     # for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
-    d = jax.device_put(d_host)
+    d = to_device(d_host)
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
     has_sigma = np.asarray(samples.sigma is not None)
     summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .._deferred import jax, jnp
 from .problem import Spec, residuals
 from .solution import RESULTS, Solution
 

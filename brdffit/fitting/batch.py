@@ -24,9 +24,9 @@ import os
 import time
 from typing import Callable, Sequence
 
-import jax
 import numpy as np
 
+from .._deferred import jax
 from ..errors import BrdfError
 from ..models import Model, get_model
 from ..results import FitResult

@@ -13,8 +13,7 @@ register LAPACK's kernels (0.1 s of a cold start).
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
+from .._deferred import jax, jnp
 
 #: smallest pivot^2 of the Cholesky factor: a direction the data do not determine gets a huge, finite variance
 PIVOT = 1e-300

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-import jax
-import jax.numpy as jnp
-
+from .._deferred import jax, jnp
 from .linalg import spd_solve
 from .solution import RESULTS, Solution
 

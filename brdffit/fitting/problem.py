@@ -12,9 +12,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
+from .._deferred import jnp
 from ..errors import BrdfError, OptionError
 from ..models import Model
 from ..params import Layout

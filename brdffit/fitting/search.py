@@ -41,9 +41,9 @@ import dataclasses
 import functools
 import math
 
-import jax
 import numpy as np
 
+from .._deferred import jax
 from ..samples import SampleSet
 from .problem import LINEAR_LOSSES, Spec
 from .solution import RESULTS
@@ -127,8 +127,9 @@ def _row_shapes(d: dict) -> dict:
     n = np.shape(d["y"])[0]
     if n <= SCAN_ROWS:
         return d
-    return {k: (jax.ShapeDtypeStruct((SCAN_ROWS,) + np.shape(v)[1:], np.asarray(v).dtype) if np.ndim(v) else v)
-            for k, v in d.items()}
+    # zero-stride arrays stand for the shapes (no memory, and no JAX: brdffit.xrt keys on shape and dtype alone)
+    return {k: (np.broadcast_to(np.zeros((), np.asarray(v).dtype), (SCAN_ROWS,) + np.shape(v)[1:]) if np.ndim(v)
+                else v) for k, v in d.items()}
 
 
 def _local_minima(costs: np.ndarray, dims: int) -> np.ndarray:

@@ -10,9 +10,9 @@ fit is at an optimum that explains the data is decided from the data as well
 from __future__ import annotations
 
 import enum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import jax.numpy as jnp
+from ..aot import EXPORT_HOOKS
 
 
 class RESULTS(enum.IntEnum):
@@ -58,10 +58,10 @@ class Solution(NamedTuple):
     Fields are arrays (batched along leading axes when the solve is vmapped).
     """
 
-    x: jnp.ndarray
-    cost: jnp.ndarray
-    steps: jnp.ndarray
-    result: jnp.ndarray
+    x: Any
+    cost: Any
+    steps: Any
+    result: Any
 
 
 def _register_for_export() -> None:
@@ -74,4 +74,4 @@ def _register_for_export() -> None:
         pass
 
 
-_register_for_export()
+EXPORT_HOOKS.append(_register_for_export)  # run before a module is exported or read: it needs JAX

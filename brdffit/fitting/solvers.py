@@ -18,10 +18,9 @@ from __future__ import annotations
 
 import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .._deferred import jax, jnp
 from ..aot import cached
 from ..models import is_builtin
 from . import varpro
@@ -89,19 +88,20 @@ def solve_fn(spec: Spec, method: str, max_steps: int, batched: bool = False, con
     better, unless ``continuation`` is off (starts from the search are good
     enough for the direct one alone).
     """
-    solve = _varpro_solve(spec, max_steps) if method == "varpro" else _lm_solve(spec, max_steps, continuation)
-    fn = jax.vmap(solve, in_axes=(0, None))
-    if batched:
-        fn = jax.vmap(fn, in_axes=(0, 0))
+    def build():
+        solve = _varpro_solve(spec, max_steps) if method == "varpro" else _lm_solve(spec, max_steps, continuation)
+        fn = jax.vmap(solve, in_axes=(0, None))
+        return jax.jit(jax.vmap(fn, in_axes=(0, 0)) if batched else fn)
+
     # batches may arrive sharded over devices: those are traced as usual, not exported
-    return cached(f"solve/{spec.key}/{method}/{max_steps}/{continuation}", jax.jit(fn),
+    return cached(f"solve/{spec.key}/{method}/{max_steps}/{continuation}", build=build,
                   enabled=is_builtin(spec.model) and not batched, poly=(0, 1))
 
 
 @functools.lru_cache(maxsize=None)
 def summary_fn(spec: Spec):
     """The uncertainty summary at x (:func:`~.uncertainty.summary`): one compiled call."""
-    return cached(f"summary/{spec.key}", jax.jit(lambda x, d, has_sigma: summary(spec, x, d, has_sigma)),
+    return cached(f"summary/{spec.key}", build=lambda: jax.jit(lambda x, d, has_sigma: summary(spec, x, d, has_sigma)),
                   enabled=is_builtin(spec.model), poly=(1,))
 
 
@@ -117,12 +117,13 @@ def scan_fn(spec: Spec):
         r = r.reshape(-1, spec.n_channels)
         return 0.5 * jnp.sum(r * r, axis=0)
 
-    if project and not sp.channel_theta and idx.size:  # the Gram form: several times faster
-        fn = jax.jit(lambda xs, d: varpro.scan_costs(spec, xs[:, idx], d))
-    else:
-        fn = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    def build():
+        if project and not sp.channel_theta and idx.size:  # the Gram form: several times faster
+            return jax.jit(lambda xs, d: varpro.scan_costs(spec, xs[:, idx], d))
+        return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
     # exported for any number of rows; the candidates' count is the model's own (the scan's blocks depend on it)
-    return cached(f"scan/{spec.key}/{project}", fn, enabled=is_builtin(spec.model), poly=(1,))
+    return cached(f"scan/{spec.key}/{project}", build=build, enabled=is_builtin(spec.model), poly=(1,))
 
 
 _MAPPED: dict = {}
@@ -140,9 +141,9 @@ def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
     key = (name, spec, fn_args)
     fn = _MAPPED.get(key)
     if fn is None:
-        inner = fn_of_spec(spec, *fn_args).fn
+        inner = fn_of_spec(spec, *fn_args)
         fn = _MAPPED[key] = cached(f"mapped/{name}/{spec.key}/{fn_args}",
-                                   jax.jit(lambda *a: jax.lax.map(lambda z: inner(*z), a)),
+                                   build=lambda: jax.jit(lambda *a: jax.lax.map(lambda z: inner.fn(*z), a)),
                                    enabled=is_builtin(spec.model))
     return fn
 

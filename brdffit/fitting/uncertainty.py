@@ -12,10 +12,9 @@ bound, and must be named all the same.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .._deferred import jax, jnp
 from .linalg import spd_inverse
 from .problem import Spec, predict, residuals, residuals_from_prediction
 

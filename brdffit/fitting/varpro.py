@@ -18,10 +18,9 @@ import dataclasses
 import functools
 import itertools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .._deferred import jax, jnp
 from .linalg import cho_solve, cholesky
 from .problem import LINEAR_LOSSES, Spec
 

@@ -28,14 +28,13 @@ import dataclasses
 import functools
 from typing import Mapping
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .. import aot
+from .._deferred import jax, jnp
 from ..errors import BrdfError
 from ..models import Model, get_model
 from . import raster
-from .. import aot
 from ._compile import counted
 from .scene import Camera, Mesh, Scene, as_scene
 

@@ -20,12 +20,12 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
+from .. import aot
+from .._deferred import jnp
 from ..atomic import atomic_path
 from ..errors import BrdfError
-from .. import aot
 from ._compile import counted
 
 TONES = ("linear", "reinhard", "aces")

@@ -46,11 +46,10 @@ from __future__ import annotations
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import aot
+from .._deferred import jax, jnp
 from ._compile import counted
 from .scene import Camera, Mesh, Plane, Sphere
 

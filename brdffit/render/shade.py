@@ -33,13 +33,12 @@ import dataclasses
 import functools
 from typing import Mapping, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from .. import aot
+from .._deferred import jax, jnp
 from ..errors import BrdfError
 from ..models import Model, as_param_arrays, get_model, is_builtin
-from .. import aot
 from ._compile import counted
 from .gbuffer import GBuffer, slots
 from .image import encode_srgb, tonemap, write_exr, write_png
