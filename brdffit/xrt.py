@@ -13,7 +13,7 @@ JAX runs such an entry here: the arguments (numpy arrays, Python scalars,
 nested in dicts and tuples as JAX would flatten them) go to the device, the
 results come back as numpy arrays in the same structure.
 
-This uses jaxlib's client API below JAX's (the versions are pinned in
+This uses jaxlib's client API below JAX's (jax and jaxlib are bounded to 0.10 in
 ``pyproject.toml``); anything it cannot do (another jaxlib, an entry it cannot
 read, arguments it does not expect) returns None or raises :class:`Unusable`,
 and the caller goes to JAX, quietly.  The tests hold its results equal to
