@@ -28,6 +28,11 @@ sample and start counts symbolic (``jax.export`` shape polymorphism), so that a
 first run lowers the stored module instead of tracing.  A function whose code
 needs concrete sizes is left to trace; a stale or corrupt module is traced
 around, quietly.
+
+Beside each executable it compiles, :class:`cached` writes an entry of
+:mod:`brdffit.xrt`, which jaxlib's runtime runs without JAX: a process that has
+not imported JAX (a warm ``brdffit fit``) calls those, and imports JAX only for
+what is not on disk (:mod:`brdffit._deferred`).
 """
 
 from __future__ import annotations
