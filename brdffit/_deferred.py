@@ -25,7 +25,7 @@ def configure() -> None:
 
 
 class _Module(types.ModuleType):
-    """A module that imports ``name`` when one of its attributes is first read, and then holds its namespace."""
+    """A module that imports ``name`` when one of its attributes is first read, and reads through to it."""
 
     def __init__(self, name: str):
         super().__init__(name)
@@ -43,10 +43,6 @@ class _Module(types.ModuleType):
         return getattr(mod, attr)
 
 
-def module(name: str) -> types.ModuleType:
-    return _Module(name)
-
-
-jax = module("jax")
-jnp = module("jax.numpy")
-jsp_special = module("jax.scipy.special")
+jax = _Module("jax")
+jnp = _Module("jax.numpy")
+jsp_special = _Module("jax.scipy.special")

@@ -171,13 +171,13 @@ def export_key() -> str:
 
 #: run once before the first module is exported or read (a result type's serialization, registered with JAX)
 EXPORT_HOOKS: list = []
-_HOOKED: list = []
+_HOOKS_LOCK = threading.Lock()  # compile threads read modules too: none reads one before the hooks have run
 
 
 def _export_ready() -> None:
-    while len(_HOOKED) < len(EXPORT_HOOKS):
-        EXPORT_HOOKS[len(_HOOKED)]()
-        _HOOKED.append(True)
+    with _HOOKS_LOCK:
+        while EXPORT_HOOKS:
+            EXPORT_HOOKS.pop(0)()
 
 
 _POOL = None
@@ -269,8 +269,11 @@ class cached:
 
     def _lite_bad(self, args) -> bool:
         """Whether this process found an xrt entry for ``args`` that it could not load."""
-        path = self._lite_path(xrt.signature(args)) if self._lite else None
-        return path is not None and self._lite.get(xrt.signature(args), False) is None and os.path.exists(path)
+        if not self._lite:
+            return False
+        sig = xrt.signature(args)
+        path = self._lite_path(sig)
+        return path is not None and self._lite.get(sig, False) is None and os.path.exists(path)
 
     def _write_lite(self, compiled, args) -> None:
         """Write the xrt entry of a freshly compiled executable (a loaded one, serialized again, would lack its
@@ -294,9 +297,9 @@ class cached:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
         if xrt.wanted() and self.enabled and _BUILT is None:
             sig = xrt.signature(args)
-            path = self._lite_path(sig)
             if sig in self._lite:
                 return
+            path = self._lite_path(sig)
             if path is not None and os.path.exists(path):
                 self._lite[sig] = _pool().submit(xrt.load, path)
                 return

@@ -124,6 +124,7 @@ def entry(compiled, args) -> bytes | None:
 
         own: list = []
         flatten(args, own)
+        leaves = signature(args)[1]
         theirs = jax.tree_util.tree_leaves(args)
         if len(own) != len(theirs) or any(a is not b for a, b in zip(own, theirs)):
             return None
@@ -134,8 +135,7 @@ def entry(compiled, args) -> bytes | None:
         tree = compiled.out_tree.unflatten(list(range(len(outs))))
         return pickle.dumps({
             "version": VERSION, "raw": xla.client.serialize_executable(xla), "kept": kept,
-            "in": [(tuple(np.shape(own[i])), np.dtype(own[i].dtype if hasattr(own[i], "dtype") else
-                                                      np.asarray(own[i]).dtype).str) for i in kept],
+            "in": [leaves[i] for i in kept],
             "out": [(tuple(o.shape), np.dtype(o.dtype).str) for o in outs], "tree": tree},
             protocol=pickle.HIGHEST_PROTOCOL)
     except Exception:  # noqa: BLE001 - nothing written: JAX serves this function

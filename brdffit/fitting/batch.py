@@ -136,8 +136,8 @@ def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sh
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
                  sharding=None, on_device=None) -> list[S.Outcome]:
     """:func:`.search.search` for every set of a chunk (``datas``: the sets' host data, ``stacked``: the same
-    stacked along a leading axis, ``on_device``: ``stacked`` already on the device, so that the solves do not copy
-    it again)."""
+    stacked along a leading axis, ``on_device``: ``stacked`` already on the device as :func:`put` cuts it, so that
+    the solves do not copy it again)."""
     rows = S.scan_rows(stacked)
     ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device)
     firsts = [S.first_starts(c, u, m, extra) for c, u, m in ranked]

@@ -68,6 +68,11 @@ def _evaluate(fun, x, args):
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
 
 
+def _free(x, g, lower, upper):
+    """The variables not held at a bound by a gradient pointing outward."""
+    return ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
+
+
 def _solve(a, g, free, lam):
     """The damped step: (A + lam diag A) s = -g over the free variables (an SPD system: no LAPACK)."""
     p = a.shape[0]
@@ -103,7 +108,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         first = s.step == 0
         cost = jnp.where(first, jnp.inf, s.cost)
         # variables held at a bound by a gradient pointing outward are frozen for this step
-        free = ~(((s.x <= lower) & (s.g > 0)) | ((s.x >= upper) & (s.g < 0)))
+        free = _free(s.x, s.g, lower, upper)
         step = jnp.where(first, 0.0, _solve(s.a, s.g, free, s.lam))
         x_new = jnp.clip(s.x + step, lower, upper)
         step = x_new - s.x
@@ -135,8 +140,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         # ridge (measured: ward on in-plane data stopped 4% above its optimum, or not, by rounding).  There the
         # undamped model still promises a real decrease: reset the damping and go on, once; a second such stop
         # ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not converged).
-        free_at = ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
-        gn = _solve(a, g, free_at, 0.0)
+        gn = _solve(a, g, _free(x, g, lower, upper), 0.0)
         promised = -(g @ gn) - 0.5 * gn @ (a @ gn)
         creeping = small_f & ~s.reset & (promised > RIDGE * c)
         small_f = small_f & ~creeping

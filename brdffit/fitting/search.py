@@ -43,7 +43,6 @@ import math
 
 import numpy as np
 
-from .._deferred import jax
 from ..samples import SampleSet
 from .problem import LINEAR_LOSSES, Spec
 from .solution import RESULTS
