@@ -193,6 +193,15 @@ def _pool():
     return _POOL
 
 
+#: XLA options every executable of brdffit's is compiled with, beside a function's own: the CPU backend's
+#: older loop emitters instead of its MLIR fusion emitters.  Measured (compile of a default fit's solve, scan
+#: and summary, one process each, alternating): cook_torrance 2.27 and 2.28 s against 1.12 and 1.29 s, ggx
+#: 3.03 and 3.04 s against 1.62 and 1.77 s, beckmann 3.33 and 3.91 s against 2.22 and 2.03 s; the warm runs of
+#: the executables are within noise of each other (docs/benchmarks.md, Cold start).  Part of the cache key
+#: (brdffit's source is).  Only CPU compiles get the CPU backend's options.
+COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
 class cached:
     """A jitted function whose compiled executables persist on disk, one per argument signature.
 
@@ -212,9 +221,9 @@ class cached:
         self.name, self._fn, self._build = name, fn, build  # build: makes fn (a jitted function) when first needed
         self.enabled = enabled
         self.poly = tuple(poly)
-        self.options = dict(options or {})
-        if self.options:
-            self.name = f"{name}/xla:{sorted(self.options.items())}"
+        if options:
+            self.name = f"{name}/xla:{sorted(options.items())}"
+        self.options = {**COMPILE_OPTIONS, **(options or {})}
         self._calls: dict = {}
         self._lite: dict = {}  # brdffit.xrt executables by their signature (None: not on disk)
         self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
@@ -287,6 +296,21 @@ class cached:
                 write_bytes(path, blob)
             except OSError:  # a read-only cache: JAX serves later runs
                 pass
+
+    def lite(self, *args):
+        """brdffit.xrt's executable for arguments shaped like ``args``, where JAX is not imported and one is on
+        disk, tried once on ``args``; else None (the caller goes to :meth:`resolve`)."""
+        if not (xrt.wanted() and self.enabled):
+            return None
+        call = self._lite_call(args)
+        if call is None:
+            return None
+        try:
+            call(*args)
+        except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
+            self._lite[xrt.signature(args)] = None
+            return None
+        return call
 
     def resolve(self, *args):
         """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
@@ -389,7 +413,7 @@ class cached:
     def _load_or_compile(self, sig, args, ahead: bool = False):
         path = self._path(sig)
         if path is None:
-            return self._lower(args).compile(self.options or None) if ahead or self.options else self.fn
+            return self._lower(args).compile(self._xla_options()) if ahead or self.options else self.fn
         from jax.experimental import serialize_executable as se
 
         if self._lite_bad(args):  # its xrt entry is corrupt: compiled again to write both (a loaded executable,
@@ -410,9 +434,13 @@ class cached:
             pass
         return self._compile_for(self._lower(args), path, args)
 
+    def _xla_options(self) -> dict | None:
+        cpu = jax.default_backend() == "cpu"
+        return {k: v for k, v in self.options.items() if cpu or not k.startswith("xla_cpu_")} or None
+
     def _compile_for(self, lowered, path, args):
         """Compile, and keep the executable at ``path`` (None: nowhere) and its entry for brdffit.xrt beside it."""
-        compiled = lowered.compile(self.options or None)
+        compiled = lowered.compile(self._xla_options())
         if path is not None:
             try:
                 from jax.experimental import serialize_executable as se

@@ -154,13 +154,14 @@ def _logprob_fn(spec, noise_scale: bool, likelihood: str, kinds: tuple):
     # XLA's YNNPACK fusion of the final sum made each call 0.37 ms instead of 0.19 ms (oren_nayar, 8 walkers x
     # 1,536 x 3 values, measured): this one function is compiled without it
     return cached(f"mcmc/logprob/{spec.key}/{noise_scale}/{likelihood}/{','.join(kinds)}",
-                  jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model),
+                  build=lambda: jax.jit(jax.vmap(one, in_axes=(0, None, None, None))), enabled=is_builtin(spec.model),
                   options=NO_YNN)
 
 
 @functools.lru_cache(maxsize=None)
 def _predict_fn(spec):
-    return cached(f"mcmc/predict/{spec.key}", jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None))),
+    return cached(f"mcmc/predict/{spec.key}",
+                  build=lambda: jax.jit(jax.vmap(lambda x, d: predict(spec, x, d), in_axes=(0, None))),
                   enabled=is_builtin(spec.model))
 
 
@@ -182,16 +183,18 @@ class _Problem:
         self.kinds = tuple(priors.get(s.name, "uniform") for s, n in zip(model.params, self.layout.sizes)
                            for _ in range(n))
         self.noise_scale = noise_scale
-        self.d = {k: jnp.asarray(v) for k, v in prepare_data(samples, "wls").items()}
+        d = prepare_data(samples, "wls")
         self.n_used = int(samples.mask.sum())
         self.x_fit = np.asarray(fit_result.x, float)
         if samples.sigma is not None:
             self.s0 = 1.0
-        else:
-            r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
+        else:  # the residuals' scale at the optimum (JAX: the residual function is traced here)
+            r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), {k: jnp.asarray(v) for k, v in d.items()}))
             self.s0 = float(math.sqrt(max(r @ r, 1e-300) / max(self.n_used - self.layout.size, 1)))
         self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
-        self.s0, self.n_used = jnp.asarray(self.s0), jnp.asarray(self.n_used)  # weak-typed scalars, moved once
+        # host arrays while JAX is not imported (a warm CLI run: the cached executables run through brdffit.xrt)
+        self.d, self.s0, self.n_used = d, np.float64(self.s0), np.int64(self.n_used)
+        self._host = True
         self._calls = {}
         self.labels = self.layout.labels + ((LOG_NOISE,) if noise_scale else ())
         self.n_dim = len(self.labels)
@@ -201,8 +204,22 @@ class _Problem:
         thetas = np.asarray(thetas, float)
         call = self._calls.get(thetas.shape)  # emcee asks for all walkers once, then for each half
         if call is None:
-            call = self._calls[thetas.shape] = self.fn.resolve(thetas, self.d, self.s0, self.n_used)
+            call = self._calls[thetas.shape] = self._resolve(thetas)
         return np.asarray(call(thetas, self.d, self.s0, self.n_used))
+
+    def _resolve(self, thetas):
+        """The executable for walkers shaped like ``thetas``: brdffit.xrt's where JAX is not imported and the
+        executable is on disk (JAX's import was 0.5 s of a 4 s ``--mcmc``), else JAX's, with the data moved to
+        the device once and the scalars weak-typed as they are compiled."""
+        args = (thetas, self.d, self.s0, self.n_used)
+        lite = self.fn.lite(*args) if self._host else None
+        if lite is not None:
+            return lite
+        if self._host:
+            self.d = {k: jnp.asarray(v) for k, v in self.d.items()}
+            self.s0, self.n_used = jnp.asarray(float(self.s0)), jnp.asarray(int(self.n_used))
+            self._host = False
+        return self.fn.resolve(thetas, self.d, self.s0, self.n_used)
 
     def initial_ball(self, walkers, rng):
         """Walkers in a small ball about the optimum, strictly inside the bounds."""

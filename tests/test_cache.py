@@ -153,10 +153,10 @@ print(json.dumps({"jax": "jax" in sys.modules, "x": [float(v) for v in r.x], "co
 """
 
 
-def _probe(sample, cache, **env):
+def _probe(sample, cache, code=_PROBE, **env):
     env = {**os.environ, "BRDFFIT_CACHE_DIR": str(cache), **env}
     env.pop("BRDFFIT_NO_CACHE", None)
-    p = subprocess.run([sys.executable, "-c", _PROBE, str(sample)], capture_output=True, text=True, env=env,
+    p = subprocess.run([sys.executable, "-c", code, str(sample)], capture_output=True, text=True, env=env,
                        cwd=ROOT, timeout=600)
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout.splitlines()[-1]), p.stderr
@@ -175,6 +175,29 @@ def test_a_warm_fit_does_not_import_jax_and_equals_jax_exactly(tmp_path, sample_
     assert np.array_equal(np.array(warm["cov"], float), np.array(jax_path["cov"], float), equal_nan=True)
     assert warm["converged"] and warm["message"] == jax_path["message"]
     assert "pjrt_client" not in err and "Traceback" not in err  # as quiet as JAX
+
+
+_MCMC_PROBE = """
+import json, sys
+from brdffit import fitting, io, mcmc
+s = io.load_samples(sys.argv[1])
+post = mcmc.sample(s, fitting.fit(s, "cook_torrance"), steps=60, progress=False)
+print(json.dumps({"jax": "jax" in sys.modules, "chain": post.chain.chain.ravel().tolist(),
+                  "lp": post.chain.log_prob.ravel().tolist()}))
+"""
+
+
+def test_a_warm_mcmc_does_not_import_jax_and_equals_jax_exactly(tmp_path, sample_file):
+    """--mcmc's thousands of log-probability calls run through brdffit.xrt too (JAX's import was 0.5 s of 4 s)."""
+    cache = tmp_path / "cache"
+    first, _ = _probe(sample_file, cache, code=_MCMC_PROBE)
+    assert first["jax"]
+    warm, err = _probe(sample_file, cache, code=_MCMC_PROBE)
+    assert not warm["jax"], err
+    jax_path, _ = _probe(sample_file, cache, code=_MCMC_PROBE, BRDFFIT_NO_XRT="1")
+    assert jax_path["jax"]
+    assert warm["chain"] == jax_path["chain"] == first["chain"]  # the same walk, bit for bit
+    assert warm["lp"] == jax_path["lp"]
 
 
 def test_a_corrupt_or_foreign_xrt_entry_is_replaced_quietly(tmp_path, sample_file):
