@@ -236,14 +236,8 @@ class cached:
         return self._fn
 
     def __call__(self, *args):
-        if xrt.wanted() and self.enabled:
-            lite = self._lite_call(args)
-            if lite is not None:
-                try:
-                    return lite(*args)
-                except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
-                    self._lite[xrt.signature(args)] = None
-        return self._jax_call(args)(*args)
+        call, out = self._lite_run(args)
+        return out if call is not None else self._jax_call(args)(*args)
 
     def _jax_call(self, args):
         """JAX's executable for ``args``: from memory, from disk, or compiled."""
@@ -297,20 +291,22 @@ class cached:
             except OSError:  # a read-only cache: JAX serves later runs
                 pass
 
+    def _lite_run(self, args):
+        """brdffit.xrt's executable for ``args`` and its result, where JAX is not imported and one is on disk;
+        (None, None) where it cannot serve them (the caller goes to JAX)."""
+        if xrt.wanted() and self.enabled:
+            call = self._lite_call(args)
+            if call is not None:
+                try:
+                    return call, call(*args)
+                except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
+                    self._lite[xrt.signature(args)] = None
+        return None, None
+
     def lite(self, *args):
-        """brdffit.xrt's executable for arguments shaped like ``args``, where JAX is not imported and one is on
-        disk, tried once on ``args``; else None (the caller goes to :meth:`resolve`)."""
-        if not (xrt.wanted() and self.enabled):
-            return None
-        call = self._lite_call(args)
-        if call is None:
-            return None
-        try:
-            call(*args)
-        except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
-            self._lite[xrt.signature(args)] = None
-            return None
-        return call
+        """brdffit.xrt's executable for arguments shaped like ``args``, tried once on ``args``, or None (the
+        caller goes to :meth:`resolve`)."""
+        return self._lite_run(args)[0]
 
     def resolve(self, *args):
         """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
@@ -413,7 +409,7 @@ class cached:
     def _load_or_compile(self, sig, args, ahead: bool = False):
         path = self._path(sig)
         if path is None:
-            return self._lower(args).compile(self._xla_options()) if ahead or self.options else self.fn
+            return self._lower(args).compile(self._xla_options())
         from jax.experimental import serialize_executable as se
 
         if self._lite_bad(args):  # its xrt entry is corrupt: compiled again to write both (a loaded executable,

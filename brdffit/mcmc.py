@@ -183,18 +183,15 @@ class _Problem:
         self.kinds = tuple(priors.get(s.name, "uniform") for s, n in zip(model.params, self.layout.sizes)
                            for _ in range(n))
         self.noise_scale = noise_scale
-        d = prepare_data(samples, "wls")
-        self.n_used = int(samples.mask.sum())
         self.x_fit = np.asarray(fit_result.x, float)
-        if samples.sigma is not None:
-            self.s0 = 1.0
-        else:  # the residuals' scale at the optimum (JAX: the residual function is traced here)
-            r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), {k: jnp.asarray(v) for k, v in d.items()}))
-            self.s0 = float(math.sqrt(max(r @ r, 1e-300) / max(self.n_used - self.layout.size, 1)))
-        self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
         # host arrays while JAX is not imported (a warm CLI run: the cached executables run through brdffit.xrt)
-        self.d, self.s0, self.n_used = d, np.float64(self.s0), np.int64(self.n_used)
+        self.d, self.s0, self.n_used = prepare_data(samples, "wls"), np.float64(1.0), np.int64(samples.mask.sum())
         self._host = True
+        if samples.sigma is None:  # the residuals' scale at the optimum (JAX: the residual function is traced here)
+            self._on_device()
+            r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
+            self.s0 = jnp.asarray(math.sqrt(max(r @ r, 1e-300) / max(int(self.n_used) - self.layout.size, 1)))
+        self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
         self._calls = {}
         self.labels = self.layout.labels + ((LOG_NOISE,) if noise_scale else ())
         self.n_dim = len(self.labels)
@@ -211,15 +208,18 @@ class _Problem:
         """The executable for walkers shaped like ``thetas``: brdffit.xrt's where JAX is not imported and the
         executable is on disk (JAX's import was 0.5 s of a 4 s ``--mcmc``), else JAX's, with the data moved to
         the device once and the scalars weak-typed as they are compiled."""
-        args = (thetas, self.d, self.s0, self.n_used)
-        lite = self.fn.lite(*args) if self._host else None
+        lite = self.fn.lite(thetas, self.d, self.s0, self.n_used) if self._host else None
         if lite is not None:
             return lite
+        self._on_device()
+        return self.fn.resolve(thetas, self.d, self.s0, self.n_used)
+
+    def _on_device(self):
+        """The data on the device, once, and the scalars weak-typed, as JAX's executables are compiled for."""
         if self._host:
             self.d = {k: jnp.asarray(v) for k, v in self.d.items()}
             self.s0, self.n_used = jnp.asarray(float(self.s0)), jnp.asarray(int(self.n_used))
             self._host = False
-        return self.fn.resolve(thetas, self.d, self.s0, self.n_used)
 
     def initial_ball(self, walkers, rng):
         """Walkers in a small ball about the optimum, strictly inside the bounds."""
