@@ -50,8 +50,9 @@ def build(models=None, channels=(1, 3), report=None) -> list:
                     built.append((f"{name}/{c}", f"not exported: {type(e).__name__}: {e}", None))
                 if report is not None:
                     report(name, c)
-    if models is None:  # a whole build: modules of other brdffit or jax builds go
-        kept = {file for _, how, file in built if how in ("exported", "current")}
+    kept = {file for _, how, file in built if how in ("exported", "current")}
+    if models is None and kept:  # a whole build: modules of other brdffit or jax builds go (not when this
+        # environment could export nothing: a Python without JAX run in the source tree removed every module)
         try:
             for e in os.scandir(aot.EXPORTS):
                 if e.name.endswith(".stablehlo") and e.name not in kept:
@@ -74,6 +75,10 @@ def main(argv=None) -> int:
     for name, how in done:
         if how not in ("exported", "current") and verbose:
             print(f"  {name}: {how}")
+    if done and not made + kept:
+        print(f"brdffit: error: no module could be exported in this environment ({done[0][1]}); "
+              f"run it with the Python brdffit is installed in", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -142,6 +142,28 @@ def test_first_run_compiles_the_exported_modules_without_tracing(tmp_path, sampl
     assert _x(tmp_path / "c.json") == _x(tmp_path / "b.json")
 
 
+def test_a_build_that_can_export_nothing_removes_no_module(tmp_path, monkeypatch, capsys):
+    """A whole build in an environment that cannot export (measured: a Python without JAX, run in the source
+    tree) kept nothing, and so removed every module the installed build had made; it now removes none, and
+    says why in one line with a non-zero exit."""
+    from brdffit.fitting import search
+
+    exports = tmp_path / "exported"
+    exports.mkdir()
+    theirs = exports / "built-by-the-installed-environment.stablehlo"
+    theirs.write_bytes(b"module")
+    monkeypatch.setattr(aot, "EXPORTS", str(exports))
+
+    def cannot(*a, **k):
+        raise ModuleNotFoundError("No module named 'jax'")
+
+    monkeypatch.setattr(search, "prepare", cannot)
+    assert prebuild.main([]) == 1
+    assert theirs.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no module could be exported" in err[0] and "jax" in err[0]
+
+
 # --- brdffit.xrt: a warm fit runs its executables through jaxlib alone, without importing JAX ---
 
 _PROBE = """

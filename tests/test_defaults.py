@@ -129,3 +129,24 @@ def test_not_finite_is_not_converged():
     values[3] = 1e300
     r = fitting.fit(SampleSet(s.wi, s.wo, values, sigma=s.sigma), "lambert")
     assert not r.converged and any("not finite" in w for w in r.warnings)
+
+
+def test_a_model_that_cannot_explain_the_data_starts_only_from_the_basins_its_scan_saw(monkeypatch):
+    """cook_torrance (one shape parameter, colours projected: the scan is the exact profile of the cost) on the
+    anisotropic GGX data of brushed_metal, which it cannot explain: the escalation starts from the scan's other
+    local minima only, not from six more candidates and space-filling starts (10 starts before), and ends at the
+    same cost as all of those, saying that the data are not explained."""
+    import os
+
+    from brdffit import io
+    from brdffit.fitting import search
+
+    s = io.load_samples(os.path.join(os.path.dirname(os.path.dirname(__file__)), "data_synthetic",
+                                     "brushed_metal.csv"))
+    r = fitting.fit(s, "cook_torrance")
+    monkeypatch.setattr(search, "PROFILE_DIMS", ())
+    every = fitting.fit(s, "cook_torrance")
+    assert len(every.start_costs) >= 9
+    assert max(1, len(r.start_costs)) <= 3
+    assert r.loss <= every.loss * (1 + 1e-9)
+    assert not r.converged and any("does not explain the data" in w for w in r.warnings)

@@ -167,9 +167,8 @@ def test_batch_matches_single_fits():
 def test_batch_scan_rows_and_grid_are_each_sets_own():
     """A chunk's scan rows and grid are chosen for all sets at once (vectorized): they must be exactly what one
     set alone gets, also beyond the scan's row cap (where rows are chosen) and with masked values."""
-    from brdffit.fitting import batch as B
     from brdffit.fitting import search as S
-    from brdffit.fitting.problem import Spec, bucket, prepare_data
+    from brdffit.fitting.problem import Spec, bucket, prepare_data, prepare_stack
 
     sets = [_synthetic("ggx", {"kd": [0.1 + 0.2 * i, 0.3, 0.5], "f0": [0.4, 0.3, 0.2], "alpha_x": 0.05 + 0.2 * i,
                                "alpha_y": 0.2}, n=1500, noise=0.02, seed=i) for i in range(3)]
@@ -180,9 +179,14 @@ def test_batch_scan_rows_and_grid_are_each_sets_own():
     sets[1] = dataclasses.replace(sets[1], mask=mask)
     spec = Spec(brdffit.get_model("ggx"), 3, "wls")
     datas = [prepare_data(s, "wls", bucket(1500)) for s in sets]
-    rows = S.scan_rows(B._stack(datas))
+    stacked = prepare_stack(sets, "wls", bucket(1500))
+    rows = S.scan_rows(stacked)
     cands, unit, idx = S.grid_base(spec, rows, 0)
+    totals = np.random.default_rng(0).uniform(1.0, 2.0, cands.shape[:2])  # costs with several local minima
+    ranked = S.rank_grids(cands, unit, totals, spec, idx)
     for i, d in enumerate(datas):
+        for k, v in d.items():
+            np.testing.assert_array_equal(stacked[k][i], v)
         own = S.scan_rows(d)
         assert own["y"].shape[0] == S.SCAN_ROWS
         for k, v in own.items():
@@ -190,6 +194,8 @@ def test_batch_scan_rows_and_grid_are_each_sets_own():
         c1, u1, i1 = S.grid_base(spec, own, 0)
         np.testing.assert_array_equal(cands[i], c1)
         np.testing.assert_array_equal(unit, u1)
+        for a, b in zip(ranked[i], S.rank_grid(c1, u1, totals[i], spec, i1)):
+            np.testing.assert_array_equal(a, b)
     batch = fitting.fit_batch(sets, "ggx", progress=False)
     for s, b in zip(sets, batch):
         np.testing.assert_allclose(b.x, fitting.fit(s, "ggx").x, rtol=1e-5, atol=1e-7)

@@ -1,6 +1,5 @@
 """The fitting package's parts on problems with known answers: the box least squares, the LM, the status codes."""
 
-import itertools
 
 import jax
 import jax.numpy as jnp
@@ -161,3 +160,42 @@ def test_no_import_cycles():
     cycles = sorted({tuple(sorted((a, b))) for a in graph for b in reach[a] if a in reach.get(b, ())})
     assert not cycles, cycles
     assert {"brdffit.fitting.problem", "brdffit.results", "brdffit.models"} <= reach["brdffit.fitting.api"]
+
+
+@pytest.mark.parametrize("model", __import__("brdffit.sweep", fromlist=["models"]).models())
+def test_a_compressed_jacobian_equals_the_full_one(model):
+    """One tangent per parameter (problem.jacobian_groups) gives every entry of the plain Jacobian, for every
+    built-in model and sum in 3 channels, over all parameters (lm, the summary) and over the iterated ones of
+    variable projection: channel c of the model depends on channel c of each colour parameter alone."""
+    from brdffit.fitting.lm import jacobian_rows
+    from brdffit.fitting.problem import Spec, jacobian_groups, prepare_data, residuals
+    from brdffit.models import get_model
+
+    spec = Spec(get_model(model), 3, "wls")
+    layout = spec.layout
+    rng = np.random.default_rng(0)
+    s, _ = synth.generate("lambert", {"albedo": [0.3, 0.4, 0.5]}, "hemisphere", seed=1, n=64)
+    d = {k: jnp.asarray(v) for k, v in prepare_data(s, "wls", 64).items()}
+    x = jnp.asarray(layout.lower + rng.uniform(0.1, 0.9, layout.size) * (layout.upper - layout.lower))
+    groups = jacobian_groups(spec)
+    assert groups is not None and len(groups[0]) == len(spec.model.params) < layout.size
+    fun = lambda z: (residuals(spec, z, d), ())  # noqa: E731
+    full = jax.jacfwd(lambda z: residuals(spec, z, d))(x).T
+    np.testing.assert_allclose(jacobian_rows(fun, x, groups)[2], full, rtol=1e-12, atol=1e-12 * float(jnp.abs(full).max()))
+    if varpro.can_project(spec) and varpro.split(spec).channel_theta:
+        idx = np.array(varpro.split(spec).theta_idx)
+        g = jacobian_groups(spec, idx)
+        f = lambda t: varpro.residuals_and_colours(spec, t, d)  # noqa: E731
+        full = jax.jacfwd(lambda t: f(t)[0])(x[idx]).T
+        np.testing.assert_allclose(jacobian_rows(f, x[idx], g)[2], full, rtol=1e-10,
+                                   atol=1e-10 * float(jnp.abs(full).max()))
+
+
+def test_a_model_of_the_users_keeps_the_plain_jacobian():
+    """A model brdffit does not ship may mix its channels: no compression is assumed for it."""
+    from brdffit.fitting.problem import Spec, jacobian_groups
+    from brdffit.models import Model, Param
+
+    m = Model("mixes_channels", (Param("kd", 0.0, 1.0, 0.5, per_channel=True),),
+              lambda p, g: jnp.mean(p["kd"], axis=-1, keepdims=True) * g.ci)
+    assert jacobian_groups(Spec(m, 3, "wls")) is None

@@ -32,7 +32,7 @@ from ..models import Model, get_model
 from ..results import FitResult
 from ..samples import SampleSet
 from . import search as S
-from .problem import Spec, bucket, check_enough_samples, prepare_data
+from .problem import Spec, bucket, check_enough_samples, one_set, prepare_stack
 from .solvers import mapped_fn as _batched
 from .solvers import scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, to_unit
@@ -104,10 +104,6 @@ def _split(fn, *args):
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
 
 
-def _stack(dicts: Sequence[dict]) -> dict:
-    return {k: np.stack([d[k] for d in dicts]) for k in dicts[0]}
-
-
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows."""
     c = np.asarray(_split(_batched(scan_fn, spec, "scan"), S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
@@ -130,7 +126,7 @@ def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sh
     if idx.size == 0:
         return [(c, unit, np.ones(1, bool)) for c in cands]
     total = _costs(spec, cands, rows).sum(axis=-1)
-    return [S.rank_grid(c, unit, t, spec, idx) for c, t in zip(cands, total)]
+    return S.rank_grids(cands, unit, total, spec, idx)
 
 
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
@@ -223,8 +219,8 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             part = idx[begin:begin + size]
             group = [sets[i] for i in part]
             group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
-            datas = [prepare_data(s, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale) for s in group]
-            stacked = _stack(datas)
+            stacked = prepare_stack(group, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale)
+            datas = [one_set(stacked, i) for i in range(len(group))]
             dev = put(stacked) if sharding is None else None  # once for the solves and the summary
             outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev)
             has_sigma = np.array([s.sigma is not None for s in group])

@@ -51,18 +51,32 @@ class LMState(NamedTuple):
     reset: jnp.ndarray  #: whether the damping has been reset after a creeping cost-reduction stop
 
 
-def _evaluate(fun, x, args):
+def jacobian_rows(f, x, groups=None):
+    """f's residuals and aux at x and its Jacobian as P rows of M (``f`` returns (r, aux)), from one batched
+    forward-mode pass: P tangents, or one per group of columns (``groups``: :func:`~.problem.jacobian_groups`,
+    residuals ordered sample-major, channel-minor)."""
+    def along(t):  # the tangents on the leading axis: the Jacobian comes out as rows of M, no transpose
+        return jax.jvp(f, (x,), (t,))
+
+    tangents = jnp.eye(x.shape[0], dtype=x.dtype) if groups is None else jnp.asarray(groups[0], x.dtype)
+    (r, aux), (jac_t, _) = jax.vmap(along, out_axes=((None, None), 0))(tangents)
+    if groups is not None:  # each group's derivative, kept in the channel of each of its columns
+        _, group, mask = groups
+        c = mask.shape[1]
+        jac_t = (jac_t.reshape(len(tangents), r.shape[0] // c, c)[group]
+                 * jnp.asarray(mask, x.dtype)[:, None, :]).reshape(len(group), r.shape[0])
+    return r, aux, jac_t
+
+
+def _evaluate(fun, x, args, groups=None):
     """Cost, gradient, normal matrix and aux at x; ``fun`` returns (r, aux).
 
-    The Jacobian comes from one batched forward-mode pass (P tangents), and every sum over
+    The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`), and every sum over
     the residuals from one matrix product [r J]'[r J]: on the CPU each
     reduction over 30,000 residuals costs about as much as a product (measured
     0.07-0.1 ms), and the loop carries P x P numbers instead of M x P.
     """
-    def along(t):  # the tangents on the leading axis: the Jacobian comes out as P rows of M, no transpose
-        return jax.jvp(lambda z: fun(z, *args), (x,), (t,))
-
-    (r, aux), (jac_t, _) = jax.vmap(along, out_axes=((None, None), 0))(jnp.eye(x.shape[0], dtype=x.dtype))
+    r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
     z = jnp.concatenate([r[None], jac_t], axis=0)  # (1 + P, M)
     zz = z @ z.T
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
@@ -85,7 +99,8 @@ def _solve(a, g, free, lam):
 
 
 def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int = 100,
-                        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-12, has_aux: bool = False):
+                        ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-12, has_aux: bool = False,
+                        groups=None):
     """Minimise 0.5 ||fun(x, *args)||^2 subject to lower <= x <= upper.
 
     ``fun`` maps a (P,) vector to an (M,) residual vector (with ``has_aux``, to
@@ -98,7 +113,8 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
     no step lowers the cost any more and the residual is orthogonal to every
     free Jacobian column within 1e-5 (a stationary point at machine precision);
     STALLED when no step lowers the cost although it is not; MAX_STEPS;
-    NONFINITE when the start's cost is not finite.
+    NONFINITE when the start's cost is not finite.  ``groups``: columns of the
+    Jacobian that share a tangent (:func:`~.problem.jacobian_groups`).
     """
     f = fun if has_aux else (lambda x, *a: (fun(x, *a), ()))
     x0 = jnp.clip(x0, lower, upper)
@@ -112,7 +128,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         step = jnp.where(first, 0.0, _solve(s.a, s.g, free, s.lam))
         x_new = jnp.clip(s.x + step, lower, upper)
         step = x_new - s.x
-        cost_new, g_new, a_new, aux_new = _evaluate(f, x_new, args)
+        cost_new, g_new, a_new, aux_new = _evaluate(f, x_new, args, groups)
         cost_new = jnp.where(jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(g_new)) & jnp.all(jnp.isfinite(a_new)),
                              cost_new, jnp.inf)
         predicted = -(s.g @ step) - 0.5 * step @ (s.a @ step)

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._deferred import jnp
 from ..errors import BrdfError, OptionError
-from ..models import Model
+from ..models import Model, is_builtin
 from ..params import Layout
 from ..samples import SampleSet
 
@@ -118,29 +118,41 @@ def prepare_data(samples: SampleSet, loss: str, n_pad: int | None = None, use_we
     ``cos_i`` (N,) for the cosine-weighted losses, and ``scale`` (a 0-d array),
     the robust losses' scale (:func:`default_loss_scale` unless given).
     """
-    n = samples.n
-    n_pad = n_pad or bucket(n)
-    w = samples.mask.astype(float)
-    if samples.sigma is not None:
-        w = w / np.where(samples.sigma > 0, samples.sigma, np.inf)
-    if use_weights and samples.weights is not None:
-        w = w * np.sqrt(samples.weights)[:, None]
-    y = np.where(samples.mask, samples.values, 0.0)
-    cos_i = np.clip(samples.wi[:, 2], 0.0, 1.0)
-    if loss == "cosine":
-        w = w * cos_i[:, None]
+    return one_set(prepare_stack([samples], loss, n_pad or bucket(samples.n), use_weights, loss_scale), 0)
 
-    def pad(a, value=0.0):
-        out = np.full((n_pad,) + a.shape[1:], value, float)
-        out[:n] = a
-        return out
 
-    return {
-        "ix": pad(samples.wi[:, 0]), "iy": pad(samples.wi[:, 1]), "iz": pad(samples.wi[:, 2], 1.0),
-        "ox": pad(samples.wo[:, 0]), "oy": pad(samples.wo[:, 1]), "oz": pad(samples.wo[:, 2], 1.0),
-        "y": pad(y), "w": pad(w), "m": pad(samples.mask.astype(float)), "cos_i": pad(cos_i),
-        "scale": np.asarray(default_loss_scale(samples) if loss_scale is None else float(loss_scale)),
-    }
+def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_scale: float | None = None) -> dict:
+    """:func:`prepare_data` of sets of one channel count, stacked along a leading axis (a batch's chunk), each
+    written straight into its row of the stacked arrays."""
+    b, c = len(sets), sets[0].n_channels
+    out = {k: (np.ones if k in ("iz", "oz") else np.zeros)((b, n_pad)) for k in ("ix", "iy", "iz", "ox", "oy", "oz")}
+    out.update({k: np.zeros((b, n_pad, c)) for k in ("y", "w", "m")})
+    out["cos_i"], out["scale"] = np.zeros((b, n_pad)), np.empty(b)
+    for i, samples in enumerate(sets):
+        n = samples.n
+        w = samples.mask.astype(float)
+        if samples.sigma is not None:
+            w = w / np.where(samples.sigma > 0, samples.sigma, np.inf)
+        if use_weights and samples.weights is not None:
+            w = w * np.sqrt(samples.weights)[:, None]
+        cos_i = np.clip(samples.wi[:, 2], 0.0, 1.0)
+        if loss == "cosine":
+            w = w * cos_i[:, None]
+        for j, k in enumerate(("ix", "iy", "iz")):
+            out[k][i, :n] = samples.wi[:, j]
+        for j, k in enumerate(("ox", "oy", "oz")):
+            out[k][i, :n] = samples.wo[:, j]
+        out["y"][i, :n] = np.where(samples.mask, samples.values, 0.0)
+        out["w"][i, :n] = w
+        out["m"][i, :n] = samples.mask
+        out["cos_i"][i, :n] = cos_i
+        out["scale"][i] = default_loss_scale(samples) if loss_scale is None else float(loss_scale)
+    return out
+
+
+def one_set(stacked: dict, i: int) -> dict:
+    """Set ``i`` of stacked data (views, no copies)."""
+    return {k: (v[i] if v.ndim > 1 else v[i:i + 1].reshape(())) for k, v in stacked.items()}
 
 
 def predict(spec: Spec, x, d):
@@ -172,6 +184,36 @@ def residuals_from_prediction(spec: Spec, f, d):
     else:
         e = f - y
     return _robust(w * e, spec.loss, d["scale"])
+
+
+def jacobian_groups(spec: Spec, idx=None):
+    """Jacobian columns that share one forward-mode tangent: all the channels of a colour parameter.
+
+    Channel c of a built-in model depends on channel c of each colour parameter
+    alone (tested for every built-in model and sum), and so does each residual
+    of every loss: a tangent of ones over kd[0..C-1] gives, in channel c, the
+    derivative in kd[c].  A Jacobian then takes one tangent per parameter, not
+    one per flat entry (cook_torrance in 3 channels: 3 instead of 7; a
+    conductor's 11 entries: 5), the Curtis-Powell-Reid compression of a
+    Jacobian whose sparsity is known.  A model of the user's may mix its
+    channels: it keeps the plain Jacobian.
+
+    ``idx``: the flat entries iterated (default all).  Returns (tangents (G, n),
+    the group of each entry (n,), its channel mask (n, C)), or None where nothing
+    would be saved.
+    """
+    layout, c = spec.layout, spec.n_channels
+    if c == 1 or not is_builtin(spec.model):
+        return None
+    owner = np.repeat(np.arange(len(layout.sizes)), layout.sizes)
+    chan = np.concatenate([np.arange(n) if s.per_channel else [-1] for s, n in zip(spec.model.params, layout.sizes)])
+    idx = np.arange(layout.size) if idx is None else np.asarray(idx, int)
+    owners, group = np.unique(owner[idx], return_inverse=True)
+    if len(owners) == len(idx):
+        return None
+    tangents = (group[None, :] == np.arange(len(owners))[:, None]).astype(float)
+    mask = ((chan[idx, None] < 0) | (chan[idx, None] == np.arange(c)[None, :])).astype(float)
+    return tangents, group, mask
 
 
 def residuals(spec: Spec, x, d):

@@ -29,7 +29,9 @@ most conductors.  The search, in the order a fit runs it:
    still say unexplained, up to :data:`FILL` space-filling starts (ending
    after :data:`PATIENCE` in a row that found nothing lower): an
    adaptive multi-start that stops once the best cost has been found twice
-   and explains the data, without a blanket 64-start default.
+   and explains the data, without a blanket 64-start default.  Where the
+   scan is the exact profile of the cost over one shape parameter
+   (:func:`exact_profile`), the further starts are its other local minima.
 
 Losses that are not affine in the model (``huber``, ``log``, ...) search with
 ``wls`` and polish under their own loss.
@@ -132,16 +134,17 @@ def _row_shapes(d: dict) -> dict:
 
 
 def _local_minima(costs: np.ndarray, dims: int) -> np.ndarray:
-    """Whether each point of a regular grid (flattened, ``dims`` axes) is no worse than its neighbours."""
+    """Whether each point of a regular grid (flattened, ``dims`` axes; a leading set axis) is no worse than its
+    neighbours."""
     n = GRID[dims]
-    grid = costs.reshape((n,) * dims)
-    padded = np.pad(grid, 1, constant_values=np.inf)
+    grid = costs.reshape((len(costs),) + (n,) * dims)
+    padded = np.pad(grid, [(0, 0)] + [(1, 1)] * dims, constant_values=np.inf)
     ok = np.ones(grid.shape, bool)
     for shift in np.ndindex(*(3,) * dims):
         if all(s == 1 for s in shift):
             continue
-        ok &= grid <= padded[tuple(slice(s, s + n) for s in shift)]
-    return ok.ravel()
+        ok &= grid <= padded[(slice(None),) + tuple(slice(s, s + n) for s in shift)]
+    return ok.reshape(len(costs), -1)
 
 
 def _grid(dims: int, seed: int) -> np.ndarray:
@@ -228,8 +231,8 @@ def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray
     """
     layout = spec.layout
     stacked = np.ndim(rows["y"]) == 3
-    each = [{k: v[i] for k, v in rows.items()} for i in range(len(rows["y"]))] if stacked else [rows]
-    x = np.stack([diffuse_floor(spec, r, layout.default.copy()) for r in each])  # (B, P)
+    x = diffuse_floor(spec, rows, layout.default)
+    x = x if stacked else x[None]  # (B, P)
     sp = split(spec)
     idx = np.array([i for i in sp.theta_idx] if can_project(spec) else
                    [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
@@ -245,41 +248,51 @@ def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray
 
 def _refine(spec: Spec, cands: np.ndarray, unit: np.ndarray, total: np.ndarray, idx: np.ndarray,
             points: np.ndarray) -> np.ndarray:
-    """Move the grid ``points`` to the vertex of the parabola through each one and its two neighbours, axis by
-    axis (at most half a cell): a start that close to the minimum saves the solver a step or two."""
+    """Move the grid ``points`` (a mask, (B, K)) to the vertex of the parabola through each one and its two
+    neighbours, axis by axis (at most half a cell): a start that close to the minimum saves the solver a step
+    or two.  ``cands`` (B, K, P) and ``total`` (B, K): every set of a chunk at once."""
     dims = unit.shape[1]
     n = GRID[dims]
-    grid = total.reshape((n,) * dims)
-    out = cands.copy()
+    grid = total.reshape((len(total),) + (n,) * dims)
     layout = spec.layout
-    for i in points:
-        at = np.unravel_index(i, grid.shape)
-        u = to_unit(layout, cands[i])
-        for ax in range(dims):
-            if not 0 < at[ax] < n - 1:
-                continue
-            lo, hi = list(at), list(at)
-            lo[ax] -= 1
-            hi[ax] += 1
-            fm, f0, fp = grid[tuple(lo)], grid[at], grid[tuple(hi)]
-            curv = fm - 2.0 * f0 + fp
-            if np.isfinite(curv) and curv > 0:
-                u[idx[ax]] += float(np.clip(0.5 * (fm - fp) / curv, -0.5, 0.5)) / n
-        out[i, idx] = from_unit(layout, u)[idx]
+    u = to_unit(layout, cands)
+    for ax in range(dims):
+        a = ax + 1
+        pad = [(0, 0)] * (dims + 1)
+        pad[a] = (1, 1)
+        g = np.pad(grid, pad, constant_values=np.inf)  # no neighbour beyond an edge: not refined there
+        fm = np.take(g, np.arange(0, n), axis=a)
+        fp = np.take(g, np.arange(2, n + 2), axis=a)
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            curv = fm - 2.0 * grid + fp
+            ok = np.isfinite(curv) & (curv > 0)
+            step = np.where(ok, np.clip(0.5 * (fm - fp) / np.where(ok, curv, 1.0), -0.5, 0.5) / n, 0.0)
+        u[..., idx[ax]] += np.where(points, step.reshape(len(total), -1), 0.0)
+    out = cands.copy()
+    out[..., idx] = np.where(points[..., None], from_unit(layout, u)[..., idx], cands[..., idx])
     return out
+
+
+def rank_grids(cands: np.ndarray, unit: np.ndarray, totals: np.ndarray, spec: Spec | None = None,
+               idx: np.ndarray | None = None) -> list:
+    """:func:`rank_grid` of every set of a chunk at once: ``cands`` (B, K, P), ``totals`` (B, K); a list of
+    (candidates, unit coordinates, minima) per set."""
+    dims = unit.shape[1]
+    minima = _local_minima(totals, dims) if dims in GRID else np.ones(totals.shape, bool)
+    order = np.argsort(totals, axis=1, kind="stable")
+    minima &= totals <= COMPETE * np.take_along_axis(totals, order[:, :1], axis=1)
+    if spec is not None and dims in GRID:
+        best = np.zeros(totals.shape, bool)
+        np.put_along_axis(best, order[:, :1], True, axis=1)
+        cands = _refine(spec, cands, unit, totals, idx, minima | best)
+    return [(c[o], unit[o], m[o]) for c, o, m in zip(cands, order, minima)]
 
 
 def rank_grid(cands: np.ndarray, unit: np.ndarray, total: np.ndarray, spec: Spec | None = None,
               idx: np.ndarray | None = None):
     """Grid candidates best first by their scan cost, with the mask of competitive local minima (refined to
     their parabola's vertex when ``spec`` and the shape indices ``idx`` are given)."""
-    dims = unit.shape[1]
-    minima = _local_minima(total, dims) if dims in GRID else np.ones(len(total), bool)
-    order = np.argsort(total, kind="stable")
-    minima &= total <= COMPETE * total[order[0]]
-    if spec is not None and dims in GRID:
-        cands = _refine(spec, cands, unit, total, idx, np.flatnonzero(minima | (np.arange(len(total)) == order[0])))
-    return cands[order], unit[order], minima[order]
+    return rank_grids(cands[None], unit, total[None], spec, idx)[0]
 
 
 def grid_candidates(spec: Spec, samples: SampleSet, d_host: dict, seed: int):
@@ -377,6 +390,21 @@ def _solve(spec: Spec, starts: np.ndarray, d: dict, max_steps: int, method: str 
     return np.asarray(sol.x), np.where(np.isfinite(cost), cost, np.inf), np.asarray(sol.steps), np.asarray(sol.result)
 
 
+#: shape dimensions whose grid (:data:`GRID`) is fine enough to be the whole search when the colours are
+#: projected: the scan is then the exact profile of the cost over the shape parameter, every basin at least a
+#: cell (1/48) wide holds a grid point, and its local minima are the basins worth a start.  Measured
+#: (``default_fit.py``): with 2 (a 16 x 16 grid) ward_gmd and mitsuba_roughconductor_beckmann's surrogate missed
+#: their optimum in 2 of 240 cases, both called converged (their excess was within the noise): 1 only
+PROFILE_DIMS = (1,)
+
+
+def exact_profile(spec: Spec) -> bool:
+    """Whether the search's candidates are a :data:`GRID` over the shape parameters with the affine colours
+    solved exactly at each point (:func:`grid_candidates` on a projected problem of :data:`PROFILE_DIMS`)."""
+    return (spec.model.surrogate is None and wls_spec(spec) is None and can_project(spec)
+            and len(split(spec).theta_idx) in PROFILE_DIMS)
+
+
 def _testable(spec: Spec, samples: SampleSet) -> bool:
     """Whether the cost can be tested against the noise: the data carry sigmas and the loss is theirs."""
     return samples.sigma is not None and spec.loss in LINEAR_LOSSES
@@ -451,31 +479,43 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         tried.append(second[0])
         second_won = costs[-1] < before * (1.0 - SAME)
 
-    best = float(min(costs))
-    escalated = False
-    if _unexplained(spec, samples, best) or second_won or not np.isfinite(best) or not settled():
-        escalated = True
-        more = [i for i in _distinct(np.arange(len(cands)), unit, len(tried) + MORE) if i not in tried][:MORE]
-        # then space-filling starts over the whole box: used where the scan's candidates all lie in wrong basins
-        # (the sigmas still say unexplained) or too few are distinct
-        fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
-        pool = np.concatenate([cands[more], fill])
+    def escalate(pool, n_more: int) -> None:
+        """Solve ``pool`` in order: its first ``n_more`` always, the rest (space-filling starts) only while the
+        data stay unexplained and fewer than PATIENCE in a row failed to lower the best cost."""
         stale = 0  # space-filling starts in a row that did not lower the best cost
         for j, x0 in enumerate(pool):  # every cost is finite or inf (_solve): min() is the best
             b = min(costs)
-            if j >= MORE and np.isfinite(b) and settled() and \
+            if j >= n_more and np.isfinite(b) and settled() and \
                     (not _unexplained(spec, samples, b) or stale >= PATIENCE):
                 # the space-filling starts are for data still unexplained (or nothing finite or settled), and
                 # stop after PATIENCE in a row found nothing lower: a model that cannot fit the data (real data
                 # and a model that differs) is not searched on for a false minimum that is not there
-                break
+                return
             run(x0)
-            stale = stale + 1 if j >= MORE and not costs[-1] < b * (1.0 - SAME) else 0
+            stale = stale + 1 if j >= n_more and not costs[-1] < b * (1.0 - SAME) else 0
             c = np.asarray(costs)
             b = float(c.min())
             if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
                     not _unexplained(spec, samples, b) and settled():
-                break  # the best cost found twice, and the data explained: enough
+                return  # the best cost found twice, and the data explained: enough
+
+    best = float(min(costs))
+    escalated = False
+    if _unexplained(spec, samples, best) or second_won or not np.isfinite(best) or not settled():
+        escalated = True
+        if exact_profile(spec):
+            # the scan saw every basin a cell wide: each of its other competitive local minima gets a start,
+            # and space-filling starts only where nothing finite or settled came of them
+            at = np.concatenate([[0], np.flatnonzero(minima)])
+            escalate(cands[[i for i in _distinct(at, unit, len(tried) + MORE) if i not in tried][:MORE]], MORE)
+            if not (np.isfinite(min(costs)) and settled()):
+                escalate(from_unit(spec.layout, design(FILL, spec.layout.size, seed + 7)), 0)
+        else:
+            more = [i for i in _distinct(np.arange(len(cands)), unit, len(tried) + MORE) if i not in tried][:MORE]
+            # then space-filling starts over the whole box: used where the scan's candidates all lie in wrong
+            # basins (the sigmas still say unexplained) or too few are distinct
+            fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
+            escalate(np.concatenate([cands[more], fill]), MORE)
     xs, costs = np.asarray(xs), np.where(np.isfinite(costs), np.asarray(costs, float), np.inf)
     steps, results = np.asarray(steps), np.asarray(results)
     best = int(np.argmin(costs))

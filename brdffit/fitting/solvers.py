@@ -25,7 +25,7 @@ from ..aot import cached
 from ..models import is_builtin
 from . import varpro
 from .lm import levenberg_marquardt
-from .problem import Spec, residuals, residuals_from_prediction
+from .problem import Spec, jacobian_groups, residuals, residuals_from_prediction
 from .solution import RESULTS, Solution
 from .uncertainty import summary
 
@@ -37,6 +37,7 @@ def _varpro_solve(spec: Spec, max_steps: int):
     sp = varpro.split(spec)
     idx = np.array(sp.theta_idx, dtype=int)
     lo, hi = layout.lower[idx], layout.upper[idx]
+    groups = jacobian_groups(spec, idx)
 
     def solve(x0, d) -> Solution:
         if idx.size == 0:  # nothing to iterate on: the linear solve is the whole fit
@@ -47,7 +48,7 @@ def _varpro_solve(spec: Spec, max_steps: int):
         # the colours come out of the loop beside the shape parameters (the loop's aux): no projection after it
         d = varpro.with_columns(d)  # the data's side of the normal equations: once, not at every step
         sol, cols = levenberg_marquardt(lambda t, d: varpro.residuals_and_colours(spec, t, d), x0[idx], lo, hi,
-                                        (d,), max_steps=max_steps, has_aux=True)
+                                        (d,), max_steps=max_steps, has_aux=True, groups=groups)
         return sol._replace(x=varpro.assemble(spec, sol.x, jax.lax.stop_gradient(cols)))
 
     return solve
@@ -57,13 +58,14 @@ def _lm_solve(spec: Spec, max_steps: int, continuation: bool = True):
     layout = spec.layout
     lo, hi = layout.lower, layout.upper
     shape = ~layout.per_channel
+    groups = jacobian_groups(spec)
 
     def fun(x, d):
         return residuals(spec, x, d)
 
     def solve(x0, d) -> Solution:
         x0 = jnp.clip(x0, lo, hi)
-        direct = levenberg_marquardt(fun, x0, lo, hi, (d,), max_steps=max_steps)
+        direct = levenberg_marquardt(fun, x0, lo, hi, (d,), max_steps=max_steps, groups=groups)
         if not continuation or not (shape.any() and not shape.all()):
             return direct
         # and a continuation from the same start: first move the lobe with the colours pinned (equal
@@ -71,8 +73,8 @@ def _lm_solve(spec: Spec, max_steps: int, continuation: bool = True):
         # false minimum on some data (the direct one on a conductor's eta and k, the continuation on
         # cook_torrance from its defaults); both run, the better is kept.
         pre = levenberg_marquardt(fun, x0, jnp.where(shape, lo, x0), jnp.where(shape, hi, x0), (d,),
-                                  max_steps=max_steps)
-        alt = levenberg_marquardt(fun, pre.x, lo, hi, (d,), max_steps=max_steps)
+                                  max_steps=max_steps, groups=groups)
+        alt = levenberg_marquardt(fun, pre.x, lo, hi, (d,), max_steps=max_steps, groups=groups)
         take = alt.cost < direct.cost
         best = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), alt, direct)
         return best._replace(steps=direct.steps + pre.steps + alt.steps)

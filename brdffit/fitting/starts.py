@@ -65,17 +65,26 @@ def diffuse_mask(spec: Spec) -> np.ndarray:
 
 
 def diffuse_floor(spec: Spec, d: dict, x: np.ndarray) -> np.ndarray:
-    """``x`` with its diffuse parameters at pi times the 10th percentile of each channel of the data ``d``."""
-    layout, x = spec.layout, x.copy()
+    """``x`` with its diffuse parameters at pi times the 10th percentile of each channel of the data ``d``.
+
+    ``d`` may be stacked along a leading set axis (``y`` of shape (B, N, C)): then (B, P), every set's own.
+    """
+    layout = spec.layout
+    y, m = np.asarray(d["y"]), np.asarray(d["m"])
+    stacked = y.ndim == 3
+    if not stacked:
+        y, m = y[None], m[None]
+    x = np.repeat(np.asarray(x, float)[None], len(y), axis=0)
     mask = diffuse_mask(spec)
     if mask.any():
-        floor = np.full(spec.n_channels, 0.5)
-        for c in range(spec.n_channels):
-            v = d["y"][d["m"][:, c] > 0, c]
-            if v.size:
-                floor[c] = math.pi * np.partition(v, int(0.1 * (v.size - 1)))[int(0.1 * (v.size - 1))]
-        x[mask] = np.clip(np.tile(floor, mask.sum() // spec.n_channels), layout.lower[mask], layout.upper[mask])
-    return x
+        used = m > 0
+        count = used.sum(axis=1)  # (B, C)
+        k = (0.1 * np.maximum(count - 1, 0)).astype(int)  # the rank int(0.1 (n - 1)) of the 10th percentile
+        ranked = np.sort(np.where(used, y, np.inf), axis=1)
+        floor = np.where(count > 0, math.pi * np.take_along_axis(ranked, k[:, None, :], axis=1)[:, 0], 0.5)
+        x[:, mask] = np.clip(np.tile(floor, (1, mask.sum() // spec.n_channels)), layout.lower[mask],
+                             layout.upper[mask])
+    return x if stacked else x[0]
 
 
 def subsample(d: dict, size: int = 1024) -> dict:

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._deferred import jax, jnp
+from .._deferred import jnp
 from .linalg import spd_inverse
-from .problem import Spec, predict, residuals, residuals_from_prediction
+from .lm import jacobian_rows
+from .problem import Spec, jacobian_groups, predict, residuals, residuals_from_prediction
 
 #: a normal-matrix eigenvalue this small against the largest marks a combination the data cannot determine
 CONDITION = 1e-8
@@ -39,12 +40,13 @@ def summary(spec: Spec, x, d, has_sigma):
     lo, hi = jnp.asarray(layout.lower), jnp.asarray(layout.upper)
     f = predict(spec, x, d)
     r = residuals_from_prediction(spec, f, d).ravel()
-    jac = jax.jacfwd(lambda z: residuals(spec, z, d))(x)
+    # one tangent per parameter, not per entry (jacobian_groups), as the solver's Jacobian
+    jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, jacobian_groups(spec))[2]
     m = d["m"]
     err = jnp.where(m > 0, f - d["y"], 0.0)
     # every sum over the residuals from one product (each separate reduction costs about as much, lm.py)
-    z = jnp.concatenate([jac, r[:, None], err.reshape(-1, 1), m.reshape(-1, 1)], axis=1)
-    zz = z.T @ z
+    z = jnp.concatenate([jac_t, r[None], err.reshape(1, -1), m.reshape(1, -1)], axis=0)
+    zz = z @ z.T
     p = len(x)
     jtj, rss, n_used = zz[:p, :p], zz[p, p], zz[p + 2, p + 2]  # m is 0 or 1: m.m = sum m
     span = hi - lo
