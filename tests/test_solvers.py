@@ -1,6 +1,5 @@
 """The fitting package's parts on problems with known answers: the box least squares, the LM, the status codes."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
