@@ -216,11 +216,14 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
         n_cand = 0
     else:
         n_cand = _grid_size(spec)
-    if n_cand:
-        scan_fn(spec).prepare(np.zeros((n_cand, p)), rows)
-    # one start is the common case (the scan shows one basin): a second start compiles when first needed
+    # one start is the common case (the scan shows one basin): a second start compiles when first needed.  The
+    # solve, the longest compile, is queued before the scan: a surrogate's search then waits for its own two,
+    # and the model's solve compiles while the surrogate's scan does (measured: beckmann_conductor's first run
+    # 4.33-4.62 s against 4.62-4.84 s, alternating; cook_torrance and ward 0.1 s shorter)
     solve_fn(spec, _method(spec, method), max_steps, continuation=False).prepare(np.zeros((1 + n_extra, p)),
                                                                                 d_host)
+    if n_cand:
+        scan_fn(spec).prepare(np.zeros((n_cand, p)), rows)
 
 
 def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
