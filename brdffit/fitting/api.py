@@ -177,13 +177,14 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     d = to_device(d_host)
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
     has_sigma = np.asarray(samples.sigma is not None)
-    if x0 is None and search_mode == "auto" and method in METHODS:
-        # the summary, needed last, is compiled after the search's functions (first runs 0.1-0.3 s shorter)
+    searched = x0 is None and search_mode == "auto" and method in METHODS
+    if searched:
         prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps)
-        summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
+    # the summary, needed last, is queued after the search's functions (first runs 0.1-0.3 s shorter)
+    summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
+    if searched:
         out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
     else:
-        summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
         if x0 is None and search_mode == "auto":  # a backend: from the search's best candidate
             first = search(spec, samples, d_host, d, seed, max_steps).x
         else:

@@ -106,7 +106,7 @@ def initial_guess(spec: Spec, samples: SampleSet, d: dict, scan: Callable, seed:
     the lobe width from the peak without model-specific rules.
     """
     layout = spec.layout
-    x = diffuse_floor(spec, d, layout.default.copy())
+    x = diffuse_floor(spec, d, layout.default)
     sp = split(spec)
     idx = np.array(sp.theta_idx if can_project(spec) else
                    [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
