@@ -166,7 +166,7 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
     """One tangent per parameter (problem.jacobian_groups) gives every entry of the plain Jacobian, for every
     built-in model and sum in 3 channels, over all parameters (lm, the summary) and over the iterated ones of
     variable projection: channel c of the model depends on channel c of each colour parameter alone."""
-    from brdffit.fitting.lm import jacobian_rows
+    from brdffit.fitting.lm import jacobian_rows, normal_equations
     from brdffit.fitting.problem import Spec, jacobian_groups, prepare_data, residuals
     from brdffit.models import get_model
 
@@ -181,6 +181,12 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
     fun = lambda z: (residuals(spec, z, d), ())  # noqa: E731
     full = jax.jacfwd(lambda z: residuals(spec, z, d))(x).T
     np.testing.assert_allclose(jacobian_rows(fun, x, groups)[2], full, rtol=1e-12, atol=1e-12 * float(jnp.abs(full).max()))
+    # and the normal equations from the compressed rows equal [r J]'[r J] of the plain Jacobian
+    r, _, compressed = jacobian_rows(fun, x, groups, compressed=True)
+    z = jnp.concatenate([r[None], full])
+    want = z @ z.T
+    np.testing.assert_allclose(normal_equations(jnp.concatenate([r[None], compressed]), groups), want, rtol=1e-10,
+                               atol=1e-12 * float(jnp.abs(want).max()))
     if varpro.can_project(spec) and varpro.split(spec).channel_theta:
         idx = np.array(varpro.split(spec).theta_idx)
         g = jacobian_groups(spec, idx)
@@ -198,3 +204,42 @@ def test_a_model_of_the_users_keeps_the_plain_jacobian():
     m = Model("mixes_channels", (Param("kd", 0.0, 1.0, 0.5, per_channel=True),),
               lambda p, g: jnp.mean(p["kd"], axis=-1, keepdims=True) * g.ci)
     assert jacobian_groups(Spec(m, 3, "wls")) is None
+
+
+def test_a_solve_at_its_optimum_stops_there():
+    """A solve whose last accepted step lowered the cost by a hair more than ftol went on rejecting steps that
+    could not lower a cost already at its rounding: cook_torrance from roughness 0.2 took 9 to 14 steps (by
+    the rounding of its sums) where 5 reach the optimum to the last digit (each a full pass over the data).  The Gauss-Newton decrement (the
+    undamped model's promise below ftol of the cost) ends it there."""
+    from brdffit.fitting import solvers
+    from brdffit.fitting.problem import Spec, prepare_data
+    from brdffit.models import get_model
+
+    truth = {"kd": [0.5, 0.2, 0.1], "f0": [0.04, 0.05, 0.06], "roughness": 0.3}
+    s, _ = synth.generate("cook_torrance", truth, "hemisphere", seed=0, noise=synth.Instrument(gain=0.01), n=10000)
+    spec = Spec(get_model("cook_torrance"), 3, "wls")
+    d = {k: jnp.asarray(v) for k, v in prepare_data(s, "wls").items()}
+    solve = solvers.solve_fn(spec, "varpro", 200, continuation=False)
+    steps, costs = [], []
+    for r0 in (0.2, 0.25, 0.32, 0.4, 0.6, 0.9):
+        sol = solve(np.array([[0.5, 0.2, 0.1, 0.04, 0.05, 0.06, r0]]), d)
+        assert RESULTS(int(sol.result[0])).converged
+        steps.append(int(sol.steps[0]))
+        costs.append(float(sol.cost[0]))
+    np.testing.assert_allclose(costs, min(costs), rtol=1e-10)  # the same optimum from every start
+    assert steps[0] <= 6 and sum(steps) <= 32, steps  # before: 9 from 0.2, 41 in all
+
+
+def test_a_parameter_the_data_do_not_depend_on_does_not_end_the_solve():
+    """The Gauss-Newton decrement over every free column was 0 when one column was all zeros (the undamped
+    system singular, its step not finite, zeroed): the solve stopped after its first step and called that
+    converged (measured on beckmann_conductor, k[0] of a red channel the data did not determine: 1761 against
+    the truth's 1746).  The decrement is taken over the columns the data determine."""
+    fun = lambda x: jnp.stack([jnp.exp(x[0]) - 20.0, 0.3 * (x[0] - 2.0), 0.0 * x[1]])  # noqa: E731
+    sol = jax.jit(lambda x0: levenberg_marquardt(fun, x0, jnp.array([-5.0, -1.0]), jnp.array([5.0, 1.0])))(
+        jnp.array([0.0, 0.5]))
+    best = jax.jit(lambda x0: levenberg_marquardt(lambda z: fun(jnp.stack([z[0], 0.5])), x0, -jnp.full(1, 5.0),
+                                                  jnp.full(1, 5.0)))(jnp.array([0.0]))
+    assert RESULTS(int(sol.result)).converged
+    np.testing.assert_allclose(float(sol.x[0]), float(best.x[0]), rtol=1e-8)
+    np.testing.assert_allclose(float(sol.cost), float(best.cost), rtol=1e-10)

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import numpy as np
+
 from .._deferred import jax, jnp
 from .linalg import spd_solve
 from .solution import RESULTS, Solution
@@ -51,16 +53,17 @@ class LMState(NamedTuple):
     reset: jnp.ndarray  #: whether the damping has been reset after a creeping cost-reduction stop
 
 
-def jacobian_rows(f, x, groups=None):
+def jacobian_rows(f, x, groups=None, compressed: bool = False):
     """f's residuals and aux at x and its Jacobian as P rows of M (``f`` returns (r, aux)), from one batched
     forward-mode pass: P tangents, or one per group of columns (``groups``: :func:`~.problem.jacobian_groups`,
-    residuals ordered sample-major, channel-minor)."""
+    residuals ordered sample-major, channel-minor).  ``compressed``: the G rows of the groups' tangents as they
+    are (for :func:`normal_equations`), not expanded to the P columns."""
     def along(t):  # the tangents on the leading axis: the Jacobian comes out as rows of M, no transpose
         return jax.jvp(f, (x,), (t,))
 
     tangents = jnp.eye(x.shape[0], dtype=x.dtype) if groups is None else jnp.asarray(groups[0], x.dtype)
     (r, aux), (jac_t, _) = jax.vmap(along, out_axes=((None, None), 0))(tangents)
-    if groups is not None:  # each group's derivative, kept in the channel of each of its columns
+    if groups is not None and not compressed:  # each group's derivative, kept in the channel of each of its columns
         _, group, mask = groups
         c = mask.shape[1]
         jac_t = (jac_t.reshape(len(tangents), r.shape[0] // c, c)[group]
@@ -68,17 +71,41 @@ def jacobian_rows(f, x, groups=None):
     return r, aux, jac_t
 
 
+def normal_equations(rows, groups=None):
+    """[v J]'[v J] for residual-like rows ``rows`` (Q + G, M) whose last G are the Jacobian's rows of
+    :func:`jacobian_rows` (compressed where ``groups``): the (Q + P, Q + P) matrix of every sum over M.
+
+    Compressed, the sums are taken per channel over the G tangents, (G + Q)^2 M products instead of
+    (P + Q)^2 M, and the P columns' sums assembled from them: the column of entry j is its group's tangent in
+    the channels of its mask, so [J'J]_jk = sum_c mask_j[c] mask_k[c] S_c[group_j, group_k].  Every
+    sum is one matrix product: each separate reduction over 30,000 residuals costs about as much (measured
+    0.07-0.1 ms on the CPU).
+    """
+    if groups is None:
+        return rows @ rows.T
+    _, group, mask = groups
+    c = mask.shape[1]
+    g = len(groups[0])
+    q = rows.shape[0] - g
+    z = rows.reshape(rows.shape[0], -1, c)
+    s = jnp.einsum("anc,bnc->cab", z, z)  # (C, Q + G, Q + G)
+    at = np.concatenate([np.arange(q), q + np.asarray(group)])
+    m = np.concatenate([np.ones((q, c)), np.asarray(mask)])  # (Q + P, C)
+    return jnp.einsum("jc,kc,cjk->jk", jnp.asarray(m, rows.dtype), jnp.asarray(m, rows.dtype), s[:, at][:, :, at])
+
+
 def _evaluate(fun, x, args, groups=None):
     """Cost, gradient, normal matrix and aux at x; ``fun`` returns (r, aux).
 
-    The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`), and every sum over
-    the residuals from one matrix product [r J]'[r J]: on the CPU each
-    reduction over 30,000 residuals costs about as much as a product (measured
-    0.07-0.1 ms), and the loop carries P x P numbers instead of M x P.
+    The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`, compressed), and every sum
+    over the residuals from one product (:func:`normal_equations`); the loop carries P x P numbers instead of
+    M x P.
     """
-    r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
-    z = jnp.concatenate([r[None], jac_t], axis=0)  # (1 + P, M)
-    zz = z @ z.T
+    r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups, compressed=True)
+    # materialised once: without the barrier XLA computed the rows twice, for the product and for its
+    # transpose (two fusions of the whole model; cook_torrance's varpro solve 7.1-7.3 ms, with it 5.9-6.1)
+    z = jax.lax.optimization_barrier(jnp.concatenate([r[None], jac_t], axis=0))
+    zz = normal_equations(z, groups)  # (1 + P, 1 + P)
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
 
 
@@ -87,15 +114,18 @@ def _free(x, g, lower, upper):
     return ~(((x <= lower) & (g > 0)) | ((x >= upper) & (g < 0)))
 
 
-def _solve(a, g, free, lam):
-    """The damped step: (A + lam diag A) s = -g over the free variables (an SPD system: no LAPACK)."""
+def _solve(a, g, free, lam, finite: bool = False):
+    """The damped step: (A + lam diag A) s = -g over the free variables (an SPD system: no LAPACK); a step
+    that is not finite is 0.  With ``finite``, also whether it was."""
     p = a.shape[0]
     both = free[:, None] & free[None, :]
     diag = jnp.maximum(jnp.diagonal(a), 1e-30)
     m = jnp.where(both, a + lam * jnp.diag(diag), jnp.eye(p, dtype=a.dtype))
     scale = jnp.sqrt(jnp.diagonal(m))  # equilibrate: a unit diagonal keeps the pivots well scaled
     step = spd_solve(m / jnp.outer(scale, scale), jnp.where(free, -g, 0.0) / scale) / scale
-    return jnp.where(jnp.isfinite(step), step, 0.0)
+    ok = jnp.all(jnp.isfinite(step))
+    step = jnp.where(jnp.isfinite(step), step, 0.0)
+    return (step, ok) if finite else step
 
 
 def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int = 100,
@@ -156,10 +186,17 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         # ridge (measured: ward on in-plane data stopped 4% above its optimum, or not, by rounding).  There the
         # undamped model still promises a real decrease: reset the damping and go on, once; a second such stop
         # ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not converged).
-        gn = _solve(a, g, _free(x, g, lower, upper), 0.0)
+        # over the columns the data determine: a column of zeros (a parameter the data do not depend on) made
+        # the undamped system singular, its step 0 and its promise 0
+        gn, gn_ok = _solve(a, g, _free(x, g, lower, upper) & informative, 0.0, finite=True)
         promised = -(g @ gn) - 0.5 * gn @ (a @ gn)
         creeping = small_f & ~s.reset & (promised > RIDGE * c)
-        small_f = small_f & ~creeping
+        # and the Gauss-Newton decrement: where even the undamped step promises at most ftol of the cost, the
+        # point is the optimum to that tolerance (MINPACK's ftol test on the predicted reduction).  Without it a
+        # solve whose last accepted step lowered the cost by a hair more than ftol went on rejecting steps that
+        # cannot lower a cost already at its rounding, up to 9 full passes (measured: cook_torrance from
+        # roughness 0.2, 9-14 steps by the rounding of its sums, where 5 reach the optimum to the last digit)
+        small_f = (small_f & ~creeping) | (~first & gn_ok & jnp.isfinite(c) & (jnp.abs(promised) <= ftol * c))
         lam = jnp.where(creeping, LAMBDA_0, lam)
         nu = jnp.where(creeping, 2.0, nu)
         reset = s.reset | creeping

@@ -16,8 +16,8 @@ import numpy as np
 
 from .._deferred import jnp
 from .linalg import spd_inverse
-from .lm import jacobian_rows
-from .problem import Spec, jacobian_groups, predict, residuals, residuals_from_prediction
+from .lm import jacobian_rows, normal_equations
+from .problem import Spec, jacobian_groups, predict, residuals
 
 #: a normal-matrix eigenvalue this small against the largest marks a combination the data cannot determine
 CONDITION = 1e-8
@@ -39,16 +39,14 @@ def summary(spec: Spec, x, d, has_sigma):
     layout = spec.layout
     lo, hi = jnp.asarray(layout.lower), jnp.asarray(layout.upper)
     f = predict(spec, x, d)
-    r = residuals_from_prediction(spec, f, d).ravel()
     # one tangent per parameter, not per entry (jacobian_groups), as the solver's Jacobian
-    jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, jacobian_groups(spec))[2]
+    groups = jacobian_groups(spec)
+    r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups, compressed=True)
     m = d["m"]
     err = jnp.where(m > 0, f - d["y"], 0.0)
     # every sum over the residuals from one product (each separate reduction costs about as much, lm.py)
-    z = jnp.concatenate([jac_t, r[None], err.reshape(1, -1), m.reshape(1, -1)], axis=0)
-    zz = z @ z.T
-    p = len(x)
-    jtj, rss, n_used = zz[:p, :p], zz[p, p], zz[p + 2, p + 2]  # m is 0 or 1: m.m = sum m
+    zz = normal_equations(jnp.concatenate([r[None], err.reshape(1, -1), m.reshape(1, -1), jac_t], axis=0), groups)
+    rss, n_used, jtj = zz[0, 0], zz[2, 2], zz[3:, 3:]  # m is 0 or 1: m.m = sum m
     span = hi - lo
     at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
     free = ~at_bound
@@ -63,7 +61,7 @@ def summary(spec: Spec, x, d, has_sigma):
     cov = jnp.where(both, s2 * inv, jnp.nan)
     col = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 0.0))
     col_ok = col > 1e-9 * jnp.maximum(jnp.max(col), 1e-300)
-    rmse = jnp.sqrt(zz[p + 1, p + 1] / jnp.maximum(n_used, 1.0))
+    rmse = jnp.sqrt(zz[1, 1] / jnp.maximum(n_used, 1.0))
     return {"rss": rss, "n_used": n_used, "rmse": rmse, "cov": cov, "at_bound": at_bound, "col_ok": col_ok,
             "normal": normal}
 

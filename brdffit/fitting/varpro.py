@@ -128,38 +128,39 @@ def box_lstsq(gram, rhs, const, lo, hi, pats):
 
 
 def with_columns(d: dict) -> dict:
-    """The data with ``gcols`` (N, 3C) = [w^2, w^2 y, w^2 y^2] added: the data's side of every sum of the
-    normal equations, computed once per solve or scan instead of at every trial."""
+    """The data with ``gcols`` (N, 2C) = [w^2, w^2 y] and ``gyy`` (C,) = sum w^2 y^2 added: the data's side
+    of every sum of the normal equations, computed once per solve or scan instead of at every trial."""
     if "gcols" in d:
         return d
     w2 = d["w"] ** 2
     wy = w2 * d["y"]
-    return {**d, "gcols": jnp.concatenate([w2, wy, wy * d["y"]], axis=1)}
+    return {**d, "gcols": jnp.concatenate([w2, wy], axis=1), "gyy": jnp.sum(wy * d["y"], axis=0)}
 
 
 def _gram(bt, b0, d):
     """Normal equations of the shared-basis projection: G (C, K, K), rhs (C, K), const (C,).
 
     ``bt`` (K, N) are the basis rows, ``b0`` (N,) the offset.  Every sum over
-    samples comes out of one matrix product: the rows [B_a B_b, B_a, B_a B0,
-    B0^2, B0, 1] (N wide) times the data's columns [w^2, w^2 y, w^2 y^2] (N, 3C).
-    On the CPU each separate reduction over N measured about as long as that
-    whole product (0.07-0.1 ms at N = 10,240), and six of them made the
-    projection cost twice the model.
+    samples that depends on theta comes out of one matrix product: the rows
+    [B_a B_b, B_a B0, B0^2, B_a, B0] (N wide) times the data's columns
+    [w^2, w^2 y] (N, 2C); sum w^2 y^2 is the data's alone.  On the CPU each
+    separate reduction over N measured about as long as that whole product
+    (0.07-0.1 ms at N = 10,240), and six of them made the projection cost twice
+    the model.  (Rows of ones and a column of w^2 y^2 as well, 10 x 3C, made
+    the product 1.7 times the work.)
     """
     k = bt.shape[0]
     c = d["y"].shape[1]
-    cols = with_columns(d)["gcols"]
+    d = with_columns(d)
     pairs = [(a, b) for a in range(k) for b in range(a, k)]
-    rows = jnp.concatenate([jnp.stack([bt[a] * bt[b] for a, b in pairs]), bt, bt * b0, (b0 * b0)[None], b0[None],
-                            jnp.ones_like(b0)[None]])
-    prod = rows @ cols  # (pairs + 2K + 3, 3C)
+    rows = jnp.concatenate([jnp.stack([bt[a] * bt[b] for a, b in pairs]), bt * b0, (b0 * b0)[None], bt, b0[None]])
+    prod = rows @ d["gcols"]  # (pairs + 2K + 2, 2C)
     q = len(pairs)
     gq = prod[:q, :c]  # sum w2 B_a B_b
     gram = jnp.stack([jnp.stack([gq[pairs.index((min(a, b), max(a, b)))] for b in range(k)], 0)
                       for a in range(k)], 0)  # (K, K, C)
-    rhs = prod[q:q + k, c:2 * c] - prod[q + k:q + 2 * k, :c]  # B'W(y - B0): (K, C)
-    const = prod[q + 2 * k + 2, 2 * c:] - 2.0 * prod[q + 2 * k + 1, c:2 * c] + prod[q + 2 * k, :c]  # |y - B0|^2_W
+    rhs = prod[q + k + 1:q + 2 * k + 1, c:] - prod[q:q + k, :c]  # B'W(y - B0): (K, C)
+    const = d["gyy"] - 2.0 * prod[q + 2 * k + 1, c:] + prod[q + k, :c]  # |y - B0|^2_W
     return jnp.moveaxis(gram, -1, 0), rhs.T, const
 
 
