@@ -180,9 +180,14 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
     assert groups is not None and len(groups[0]) == len(spec.model.params) < layout.size
     fun = lambda z: (residuals(spec, z, d), ())  # noqa: E731
     full = jax.jacfwd(lambda z: residuals(spec, z, d))(x).T
-    np.testing.assert_allclose(jacobian_rows(fun, x, groups)[2], full, rtol=1e-12, atol=1e-12 * float(jnp.abs(full).max()))
+
+    def expand(rows, groups):  # each entry's column: its group's row, in the channels of the entry's mask
+        _, group, mask = groups
+        return (rows.reshape(len(rows), -1, 3)[group] * mask[:, None, :]).reshape(len(group), -1)
+
+    r, _, compressed = jacobian_rows(fun, x, groups)
+    np.testing.assert_allclose(expand(compressed, groups), full, rtol=1e-12, atol=1e-12 * float(jnp.abs(full).max()))
     # and the normal equations from the compressed rows equal [r J]'[r J] of the plain Jacobian
-    r, _, compressed = jacobian_rows(fun, x, groups, compressed=True)
     z = jnp.concatenate([r[None], full])
     want = z @ z.T
     np.testing.assert_allclose(normal_equations(jnp.concatenate([r[None], compressed]), groups), want, rtol=1e-10,
@@ -192,7 +197,7 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
         g = jacobian_groups(spec, idx)
         f = lambda t: varpro.residuals_and_colours(spec, t, d)  # noqa: E731
         full = jax.jacfwd(lambda t: f(t)[0])(x[idx]).T
-        np.testing.assert_allclose(jacobian_rows(f, x[idx], g)[2], full, rtol=1e-10,
+        np.testing.assert_allclose(expand(jacobian_rows(f, x[idx], g)[2], g), full, rtol=1e-10,
                                    atol=1e-10 * float(jnp.abs(full).max()))
 
 

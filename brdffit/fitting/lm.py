@@ -53,21 +53,17 @@ class LMState(NamedTuple):
     reset: jnp.ndarray  #: whether the damping has been reset after a creeping cost-reduction stop
 
 
-def jacobian_rows(f, x, groups=None, compressed: bool = False):
-    """f's residuals and aux at x and its Jacobian as P rows of M (``f`` returns (r, aux)), from one batched
-    forward-mode pass: P tangents, or one per group of columns (``groups``: :func:`~.problem.jacobian_groups`,
-    residuals ordered sample-major, channel-minor).  ``compressed``: the G rows of the groups' tangents as they
-    are (for :func:`normal_equations`), not expanded to the P columns."""
+def jacobian_rows(f, x, groups=None):
+    """f's residuals and aux at x and its Jacobian as rows of M (``f`` returns (r, aux)), from one batched
+    forward-mode pass: P rows, one per tangent of the identity, or with ``groups``
+    (:func:`~.problem.jacobian_groups`) G rows, one per group's tangent (residuals ordered sample-major,
+    channel-minor: row g holds, in channel c, the derivative in the group's entry of channel c), the form
+    :func:`normal_equations` takes."""
     def along(t):  # the tangents on the leading axis: the Jacobian comes out as rows of M, no transpose
         return jax.jvp(f, (x,), (t,))
 
     tangents = jnp.eye(x.shape[0], dtype=x.dtype) if groups is None else jnp.asarray(groups[0], x.dtype)
     (r, aux), (jac_t, _) = jax.vmap(along, out_axes=((None, None), 0))(tangents)
-    if groups is not None and not compressed:  # each group's derivative, kept in the channel of each of its columns
-        _, group, mask = groups
-        c = mask.shape[1]
-        jac_t = (jac_t.reshape(len(tangents), r.shape[0] // c, c)[group]
-                 * jnp.asarray(mask, x.dtype)[:, None, :]).reshape(len(group), r.shape[0])
     return r, aux, jac_t
 
 
@@ -97,11 +93,11 @@ def normal_equations(rows, groups=None):
 def _evaluate(fun, x, args, groups=None):
     """Cost, gradient, normal matrix and aux at x; ``fun`` returns (r, aux).
 
-    The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`, compressed), and every sum
+    The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`, one row per group), and every sum
     over the residuals from one product (:func:`normal_equations`); the loop carries P x P numbers instead of
     M x P.
     """
-    r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups, compressed=True)
+    r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
     # materialised once: without the barrier XLA computed the rows twice, for the product and for its
     # transpose (two fusions of the whole model; cook_torrance's varpro solve 7.1-7.3 ms, with it 5.9-6.1)
     z = jax.lax.optimization_barrier(jnp.concatenate([r[None], jac_t], axis=0))
@@ -123,9 +119,9 @@ def _solve(a, g, free, lam, finite: bool = False):
     m = jnp.where(both, a + lam * jnp.diag(diag), jnp.eye(p, dtype=a.dtype))
     scale = jnp.sqrt(jnp.diagonal(m))  # equilibrate: a unit diagonal keeps the pivots well scaled
     step = spd_solve(m / jnp.outer(scale, scale), jnp.where(free, -g, 0.0) / scale) / scale
-    ok = jnp.all(jnp.isfinite(step))
-    step = jnp.where(jnp.isfinite(step), step, 0.0)
-    return (step, ok) if finite else step
+    ok = jnp.isfinite(step)
+    step = jnp.where(ok, step, 0.0)
+    return (step, jnp.all(ok)) if finite else step
 
 
 def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int = 100,

@@ -41,7 +41,7 @@ def summary(spec: Spec, x, d, has_sigma):
     f = predict(spec, x, d)
     # one tangent per parameter, not per entry (jacobian_groups), as the solver's Jacobian
     groups = jacobian_groups(spec)
-    r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups, compressed=True)
+    r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups)
     m = d["m"]
     err = jnp.where(m > 0, f - d["y"], 0.0)
     # every sum over the residuals from one product (each separate reduction costs about as much, lm.py)
