@@ -86,13 +86,18 @@ def _gb(n: int) -> str:
     return f"{n / (1 << 30):.3g} GB" if n >= 1 << 30 else f"{n / (1 << 20):.3g} MB"
 
 
+def limit(max_memory=None) -> int:
+    """The bytes a command may plan to use: ``max_memory`` where given, else :data:`SHARE` of what is free."""
+    return parse_size(max_memory) if max_memory is not None else int(SHARE * available())
+
+
 def check(need: int, what: str, option: str | None, max_memory=None) -> int:
     """Raise :class:`ResourceError` unless ``need`` bytes fit; ``option`` is what the user can lower."""
-    limit = parse_size(max_memory) if max_memory is not None else int(SHARE * available())
+    limit_ = limit(max_memory)
     source = "the limit max_memory" if max_memory is not None else "the memory available now"
-    if need > limit:
+    if need > limit_:
         hint = ": lower {option}" if option else ""
-        raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(limit)}){hint}",
+        raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(limit_)}){hint}",
                             option)
     return need
 

@@ -232,6 +232,26 @@ def test_batch_chunks_are_few_shapes_with_little_padding():
     assert _chunk_size(5, 64, True) == 64  # a stream: always the one compiled shape
 
 
+def test_batch_takes_chunks_that_fit_in_memory():
+    """Sets too many for the memory at once are fitted in smaller chunks, not refused (a database of large sets),
+    to the same results; one set that alone does not fit is still refused, naming the limit."""
+    from brdffit.errors import ResourceError
+    from brdffit.resources import BASE, fit_bytes
+
+    sets = [_synthetic("cook_torrance", {"kd": 0.1 + 0.1 * i, "f0": 0.05, "roughness": 0.2 + 0.1 * i}, n=200,
+                       noise=0.01, seed=i) for i in range(6)]
+    c = sets[0].n_channels
+    per = fit_bytes(256 * c, brdffit.Layout(brdffit.get_model("cook_torrance"), c).size, 2, 1) - BASE
+    limit = BASE + 2 * per + per // 2  # room for two sets at once
+    small = fitting.fit_batch(sets, "cook_torrance", progress=False, max_memory=limit)
+    whole = fitting.fit_batch(sets, "cook_torrance", progress=False)
+    for a, b in zip(small, whole):
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-12)
+        assert a.converged and b.converged
+    with pytest.raises(ResourceError, match="max_memory"):
+        fitting.fit_batch(sets, "cook_torrance", progress=False, max_memory=BASE + per // 2)
+
+
 def test_batch_shards_across_host_devices(tmp_path):
     code = (
         "import jax, numpy as np, brdffit\n"

@@ -162,8 +162,8 @@ GRAIN = 8
 
 
 def _chunk_size(n_sets: int, chunk: int, fixed: bool) -> int:
-    """Sets per compiled call: equal chunks of at most ``chunk`` (100 sets: 2 x 56, where a padded last chunk
-    of 64 computed 128 and measured 0.39 s against 0.32 s), rounded up to a multiple of GRAIN so that any number
+    """Sets per compiled call: equal chunks of at most ``chunk`` (with chunk 64, 100 sets ran as 2 x 56, where a
+    padded last chunk of 64 computed 128 and measured 0.39 s against 0.32 s), rounded up to a multiple of GRAIN so that any number
     of sets compiles one of a few shapes; ``fixed`` (a stream): always ``chunk``."""
     if fixed:
         return chunk
@@ -171,8 +171,23 @@ def _chunk_size(n_sets: int, chunk: int, fixed: bool) -> int:
     return per if per <= GRAIN else min(chunk, -(-per // GRAIN) * GRAIN)
 
 
+def _fitting_size(spec: Spec, n_pad: int, starts: int, size: int, n_dev: int, max_memory=None) -> int:
+    """``size`` sets per chunk, or fewer where that many would not fit in memory (a multiple of ``n_dev``, even
+    where it is split over threads; at least ``n_dev``: :func:`~.api.check_memory` then refuses what still does
+    not fit).  A database of large sets (MERL: 1.46 million samples, 3 GB a set in a fit) is then fitted in
+    chunks that fit, not refused."""
+    from ..resources import BASE, fit_bytes, limit
+
+    per = fit_bytes(n_pad * spec.n_channels, spec.layout.size, starts, 1) - BASE
+    room = (limit(max_memory) - BASE) // max(per, 1)
+    if size <= room:
+        return size
+    step = 2 * n_dev if n_dev == 1 and threads() > 1 else n_dev
+    return max(n_dev, int(room) // step * step)
+
+
 def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", max_steps: int = 200,
-              chunk: int = 64, progress: bool = True, shard: bool = True, starts: int = 1, seed: int = 0,
+              chunk: int = 128, progress: bool = True, shard: bool = True, starts: int = 1, seed: int = 0,
               loss_scale: float | None = None, use_weights: bool = True, max_memory=None,
               on_result: Callable[[int, FitResult], None] | None = None, fixed_chunk: bool = False
               ) -> list[FitResult]:
@@ -182,7 +197,10 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     compiled once.  ``on_result(index, result)`` is called as each result is
     ready (a chunk at a time), for streaming writers.  ``fixed_chunk`` pads
     every call to ``chunk`` sets, also a last, partial one, so that a stream of
-    groups of any size reuses one compiled shape.
+    groups of any size reuses one compiled shape.  ``chunk`` is at most the
+    sets per call; fewer are taken where that many would not fit in memory.
+    (Default 128: 100 cook_torrance sets of 2,500 x 3 in one chunk of 104
+    measured 0.18-0.23 s against 0.23-0.30 s for 2 x 56 with 64, alternating.)
     """
     from .api import _check_options, check_memory, result_of, whole
 
@@ -212,6 +230,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
         size = max(n_dev, (_chunk_size(len(idx), chunk, fixed_chunk) + n_dev - 1) // n_dev * n_dev)
         if sharding is None and size > 1 and size % 2 and threads() > 1:  # even: two halves side by side (_split)
             size += 1
+        size = _fitting_size(spec, n_pad, S.FIRST + starts - 1, size, n_dev, max_memory)
         check_memory(spec, n_pad, S.FIRST + starts - 1, size, max_memory)
         extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
         for begin in range(0, len(idx), size):

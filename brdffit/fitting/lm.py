@@ -36,6 +36,8 @@ STATIONARY = 1e-5
 #: a cost-reduction stop where the Gauss-Newton model at the point still promises more than this fraction of the
 #: cost is creeping, not converged (a heavily damped step along a flat ridge): the damping is reset, once
 RIDGE = 1e-6
+#: at most this many rows take their sums as elementwise products (:func:`normal_equations`), not a matrix product
+SUMS = 3
 
 
 class LMState(NamedTuple):
@@ -73,11 +75,21 @@ def normal_equations(rows, groups=None):
 
     Compressed, the sums are taken per channel over the G tangents, (G + Q)^2 M products instead of
     (P + Q)^2 M, and the P columns' sums assembled from them: the column of entry j is its group's tangent in
-    the channels of its mask, so [J'J]_jk = sum_c mask_j[c] mask_k[c] S_c[group_j, group_k].  Every
-    sum is one matrix product: each separate reduction over 30,000 residuals costs about as much (measured
-    0.07-0.1 ms on the CPU).
+    the channels of its mask, so [J'J]_jk = sum_c mask_j[c] mask_k[c] S_c[group_j, group_k].  The
+    sums are one matrix product (a separate reduction over 30,000 residuals measured about as costly, 0.07-0.1 ms
+    on the CPU, where it was not fused with the rows' computation), except for at most :data:`SUMS` uncompressed
+    rows, whose few products and sums XLA fuses into that computation.
     """
     if groups is None:
+        if rows.shape[0] <= SUMS:
+            # a few rows (a projected solve: the residual and 1-2 shape tangents): XLA fuses the products and
+            # their sums into the computation of the rows, one pass with nothing materialised, where the matrix
+            # product materialised the rows twice and a transposed copy (measured, varpro solves on 10,000 x 3:
+            # cook_torrance 4.4 -> 2.4-2.7 ms, ggx 8.0-12.3 -> 5.7, ward 5.7 -> 4.1-4.9, blinn_phong 4.0-4.8 ->
+            # 2.0-2.1; grouped rows and more rows measured slower so)
+            q = rows.shape[0]
+            s = {(a, b): jnp.sum(rows[a] * rows[b]) for a in range(q) for b in range(a, q)}
+            return jnp.stack([jnp.stack([s[min(a, b), max(a, b)] for b in range(q)]) for a in range(q)])
         return rows @ rows.T
     _, group, mask = groups
     c = mask.shape[1]
@@ -94,13 +106,17 @@ def _evaluate(fun, x, args, groups=None):
     """Cost, gradient, normal matrix and aux at x; ``fun`` returns (r, aux).
 
     The Jacobian comes from one batched forward-mode pass (:func:`jacobian_rows`, one row per group), and every sum
-    over the residuals from one product (:func:`normal_equations`); the loop carries P x P numbers instead of
+    over the residuals from :func:`normal_equations`; the loop carries P x P numbers instead of
     M x P.
     """
     r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
-    # materialised once: without the barrier XLA computed the rows twice, for the product and for its
-    # transpose (two fusions of the whole model; cook_torrance's varpro solve 7.1-7.3 ms, with it 5.9-6.1)
-    z = jax.lax.optimization_barrier(jnp.concatenate([r[None], jac_t], axis=0))
+    z = jnp.concatenate([r[None], jac_t], axis=0)
+    if groups is not None or z.shape[0] > SUMS:
+        # for a matrix product, materialised once: without the barrier XLA computed the rows twice, for the
+        # product and for its transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms, with
+        # it 5.9-6.1).  Sums of a few rows' products are best left unmaterialised (measured: the barrier took
+        # most of their gain)
+        z = jax.lax.optimization_barrier(z)
     zz = normal_equations(z, groups)  # (1 + P, 1 + P)
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
 

@@ -90,8 +90,9 @@ def identifiability_warnings(labels, s: dict, corr: np.ndarray) -> list[str]:
         if len(names) > 1:
             out.append(f"not identifiable from these samples: only a combination of {', '.join(names)} is "
                        f"determined (normal matrix condition > {1 / CONDITION:.0e})")
-    for i, j in zip(*np.triu_indices(len(labels), 1)):
-        if (np.isfinite(corr[i, j]) and abs(corr[i, j]) > STRONG_CORRELATION and labels[i] not in bad
-                and labels[j] not in bad):
+    with np.errstate(invalid="ignore"):
+        strong = np.triu(np.isfinite(corr) & (np.abs(corr) > STRONG_CORRELATION), 1)  # a few, or none
+    for i, j in zip(*np.nonzero(strong)):
+        if labels[i] not in bad and labels[j] not in bad:
             out.append(f"{labels[i]} and {labels[j]} are strongly correlated (r = {corr[i, j]:+.4f})")
     return out
