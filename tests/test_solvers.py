@@ -201,6 +201,18 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
                                    atol=1e-10 * float(jnp.abs(full).max()))
 
 
+def test_normal_equations_of_a_few_rows_are_their_products():
+    """Up to lm.SUMS rows are summed as products (fused), more as a matrix product: the same numbers either way."""
+    from brdffit.fitting.lm import SUMS, normal_equations
+
+    rows = jnp.asarray(np.random.default_rng(3).normal(size=(SUMS + 2, 3000)))
+    for q in range(1, SUMS + 3):
+        want = np.asarray(rows[:q]) @ np.asarray(rows[:q]).T
+        got = np.asarray(jax.jit(normal_equations)(rows[:q]))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+        np.testing.assert_array_equal(got, got.T)
+
+
 def test_a_model_of_the_users_keeps_the_plain_jacobian():
     """A model brdffit does not ship may mix its channels: no compression is assumed for it."""
     from brdffit.fitting.problem import Spec, jacobian_groups
