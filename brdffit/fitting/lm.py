@@ -95,8 +95,12 @@ def normal_equations(rows, groups=None):
     c = mask.shape[1]
     g = len(groups[0])
     q = rows.shape[0] - g
-    z = rows.reshape(rows.shape[0], -1, c)
-    s = jnp.einsum("anc,bnc->cab", z, z)  # (C, Q + G, Q + G)
+    # channel-major first (C, Q + G, N): the sums are then a batched product in XLA's own layout.  Taken as
+    # "anc,bnc->cab" on the sample-major rows, XLA transposed both operands around the product (measured: the lm
+    # solve of ggx_conductor on 10,000 x 3 samples 21-24 ms against 15-16.5 ms, cook_torrance's 4.4-4.9 against
+    # 3.1-3.9 ms, ggx_conductor's summary 4.6-6.3 against 3.7-5.0 ms)
+    z = jnp.transpose(rows.reshape(rows.shape[0], -1, c), (2, 0, 1))
+    s = jnp.einsum("can,cbn->cab", z, z)  # (C, Q + G, Q + G)
     at = np.concatenate([np.arange(q), q + np.asarray(group)])
     m = np.concatenate([np.ones((q, c)), np.asarray(mask)])  # (Q + P, C)
     return jnp.einsum("jc,kc,cjk->jk", jnp.asarray(m, rows.dtype), jnp.asarray(m, rows.dtype), s[:, at][:, :, at])
@@ -111,11 +115,12 @@ def _evaluate(fun, x, args, groups=None):
     """
     r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
     z = jnp.concatenate([r[None], jac_t], axis=0)
-    if groups is not None or z.shape[0] > SUMS:
-        # for a matrix product, materialised once: without the barrier XLA computed the rows twice, for the
-        # product and for its transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms, with
-        # it 5.9-6.1).  Sums of a few rows' products are best left unmaterialised (measured: the barrier took
-        # most of their gain)
+    if groups is None and z.shape[0] > SUMS:
+        # for a plain matrix product, materialised once: without the barrier XLA computed the rows twice, for
+        # the product and for its transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms,
+        # with it 5.9-6.1).  Sums of a few rows' products are best left unmaterialised (measured: the barrier
+        # took most of their gain), and compressed rows are transposed to channel-major first (normal_equations:
+        # with a barrier, the same time)
         z = jax.lax.optimization_barrier(z)
     zz = normal_equations(z, groups)  # (1 + P, 1 + P)
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
