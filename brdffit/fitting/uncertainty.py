@@ -44,9 +44,12 @@ def summary(spec: Spec, x, d, has_sigma):
     r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups)
     m = d["m"]
     err = jnp.where(m > 0, f - d["y"], 0.0)
-    # every sum over the residuals from one product (each separate reduction costs about as much, lm.py)
-    zz = normal_equations(jnp.concatenate([r[None], err.reshape(1, -1), m.reshape(1, -1), jac_t], axis=0), groups)
-    rss, n_used, jtj = zz[0, 0], zz[2, 2], zz[3:, 3:]  # m is 0 or 1: m.m = sum m
+    # the normal equations of [r J] (lm.normal_equations); the values' error and count as sums of their own,
+    # which XLA fuses with the model (as rows of the product, cook_torrance's summary measured 2.0-2.7 ms against
+    # 1.7-1.8 ms)
+    zz = normal_equations(jnp.concatenate([r[None], jac_t], axis=0), groups)
+    rss, jtj = zz[0, 0], zz[1:, 1:]
+    n_used = jnp.sum(m)
     span = hi - lo
     at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
     free = ~at_bound
@@ -61,7 +64,7 @@ def summary(spec: Spec, x, d, has_sigma):
     cov = jnp.where(both, s2 * inv, jnp.nan)
     col = jnp.sqrt(jnp.maximum(jnp.diagonal(jtj), 0.0))
     col_ok = col > 1e-9 * jnp.maximum(jnp.max(col), 1e-300)
-    rmse = jnp.sqrt(zz[1, 1] / jnp.maximum(n_used, 1.0))
+    rmse = jnp.sqrt(jnp.sum(err * err) / jnp.maximum(n_used, 1.0))
     return {"rss": rss, "n_used": n_used, "rmse": rmse, "cov": cov, "at_bound": at_bound, "col_ok": col_ok,
             "normal": normal}
 
