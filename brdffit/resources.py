@@ -93,11 +93,11 @@ def limit(max_memory=None) -> int:
 
 def check(need: int, what: str, option: str | None, max_memory=None) -> int:
     """Raise :class:`ResourceError` unless ``need`` bytes fit; ``option`` is what the user can lower."""
-    limit_ = limit(max_memory)
+    allowed = limit(max_memory)
     source = "the limit max_memory" if max_memory is not None else "the memory available now"
-    if need > limit_:
+    if need > allowed:
         hint = ": lower {option}" if option else ""
-        raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(limit_)}){hint}",
+        raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(allowed)}){hint}",
                             option)
     return need
 

@@ -86,10 +86,13 @@ def normal_equations(rows, groups=None):
             # their sums into the computation of the rows, one pass with nothing materialised, where the matrix
             # product materialised the rows twice and a transposed copy (measured, varpro solves on 10,000 x 3:
             # cook_torrance 4.4 -> 2.4-2.7 ms, ggx 8.0-12.3 -> 5.7, ward 5.7 -> 4.1-4.9, blinn_phong 4.0-4.8 ->
-            # 2.0-2.1; grouped rows and more rows measured slower so)
+            # 2.0-2.1; grouped rows and more rows measured slower so; a barrier here took most of the gain)
             q = rows.shape[0]
             s = {(a, b): jnp.sum(rows[a] * rows[b]) for a in range(q) for b in range(a, q)}
             return jnp.stack([jnp.stack([s[min(a, b), max(a, b)] for b in range(q)]) for a in range(q)])
+        # materialised once: without the barrier XLA computed the rows twice, for the product and for its
+        # transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms, with it 5.9-6.1)
+        rows = jax.lax.optimization_barrier(rows)
         return rows @ rows.T
     _, group, mask = groups
     c = mask.shape[1]
@@ -114,15 +117,7 @@ def _evaluate(fun, x, args, groups=None):
     M x P.
     """
     r, aux, jac_t = jacobian_rows(lambda z: fun(z, *args), x, groups)
-    z = jnp.concatenate([r[None], jac_t], axis=0)
-    if groups is None and z.shape[0] > SUMS:
-        # for a plain matrix product, materialised once: without the barrier XLA computed the rows twice, for
-        # the product and for its transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms,
-        # with it 5.9-6.1).  Sums of a few rows' products are best left unmaterialised (measured: the barrier
-        # took most of their gain), and compressed rows are transposed to channel-major first (normal_equations:
-        # with a barrier, the same time)
-        z = jax.lax.optimization_barrier(z)
-    zz = normal_equations(z, groups)  # (1 + P, 1 + P)
+    zz = normal_equations(jnp.concatenate([r[None], jac_t], axis=0), groups)  # (1 + P, 1 + P)
     return 0.5 * zz[0, 0], zz[1:, 0], zz[1:, 1:], aux
 
 
