@@ -115,3 +115,36 @@ def generate_bytes(n_samples: int, n_channels: int) -> int:
 
 def render_bytes(width: int, height: int, panels: int = 1) -> int:
     return BASE + width * height * RENDER_BYTES_PER_PIXEL * max(panels, 1)
+
+
+#: glibc's mmap threshold while a batch runs: allocations below it come from (and return to) the heap
+MMAP_THRESHOLD = 32 << 20
+#: free memory at the top of the heap beyond this goes back to the system
+TRIM_THRESHOLD = 256 << 20
+_TUNED: list = []
+
+
+def reuse_freed_memory() -> bool:
+    """Let glibc keep freed blocks of up to :data:`MMAP_THRESHOLD` for reuse instead of returning them to the
+    system at once; once per process, on Linux with glibc (``BRDFFIT_MALLOC=0`` leaves malloc as it is).
+
+    A batch allocates the same large temporaries chunk after chunk (the stacked data, the scan's rows: 0.2-17
+    MB).  By its default rule glibc maps each of those afresh and unmaps it when freed, so the system hands
+    back and zeroes their pages every time: measured, 800-1,400 page faults and 17-37 ms of system time per
+    fit_batch of 100 cook_torrance sets of 2,500 x 3 (a tenth to a quarter of the batch), against 116 faults
+    and 2.9 ms so.  The cost: up to TRIM_THRESHOLD of freed memory may stay with the process.
+    """
+    if _TUNED:
+        return _TUNED[0]
+    ok = False
+    if os.environ.get("BRDFFIT_MALLOC", "1") != "0":
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6")
+            # M_MMAP_THRESHOLD (-3) and M_TRIM_THRESHOLD (-1) of <malloc.h>
+            ok = bool(libc.mallopt(-3, MMAP_THRESHOLD)) and bool(libc.mallopt(-1, TRIM_THRESHOLD))
+        except (OSError, AttributeError):  # not glibc: its malloc keeps its own rules
+            ok = False
+    _TUNED.append(ok)
+    return ok

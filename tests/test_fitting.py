@@ -218,6 +218,22 @@ def test_batch_threads_split_a_chunk_without_changing_results(monkeypatch):
         assert a.converged and b.converged and a.warnings == b.warnings
 
 
+def test_a_batch_keeps_freed_memory_for_reuse_unless_told_not_to():
+    """fit_batch sets glibc's mmap and trim thresholds once (resources.reuse_freed_memory: chunk after chunk
+    of the same large temporaries were mapped, zeroed and unmapped again); BRDFFIT_MALLOC=0 leaves malloc as it
+    is.  Each in a fresh process: the setting is the process's."""
+    code = ("import ctypes.util, sys; from brdffit import resources; ok = resources.reuse_freed_memory(); "
+            "assert resources.reuse_freed_memory() is ok; print(ok, 'glibc' if 'libc.so.6' in "
+            "(ctypes.util.find_library('c') or '') else 'other')")
+    env = {**os.environ, "BRDFFIT_MALLOC": "0"}
+    off = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert off.stdout.split()[0] == "False"
+    env.pop("BRDFFIT_MALLOC")
+    on = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    ok, libc = on.stdout.split()
+    assert ok == ("True" if libc == "glibc" else "False"), on.stdout
+
+
 def test_batch_chunks_are_few_shapes_with_little_padding():
     from brdffit.fitting.batch import GRAIN, _chunk_size
 

@@ -201,6 +201,46 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
                                    atol=1e-10 * float(jnp.abs(full).max()))
 
 
+def test_the_projected_summary_equals_the_full_jacobians():
+    """The summary of a model affine in its projected colours takes J'J from the basis rows and their shape
+    derivatives (uncertainty._projected_normal), not from the full model's Jacobian: the same matrix and
+    prediction, for every built-in model and sum it serves (in 1 and 3 channels by turns), at random parameters
+    on masked data with sigmas."""
+    from brdffit.fitting import uncertainty
+    from brdffit.fitting.problem import Spec, predict, prepare_data, residuals
+    from brdffit.models import get_model
+    from brdffit.samples import SampleSet
+
+    rng = np.random.default_rng(5)
+    wi, wo = (rng.normal(size=(300, 3)) for _ in range(2))
+    for v in (wi, wo):
+        v[:, 2] = np.abs(v[:, 2])
+        v /= np.linalg.norm(v, axis=1)[:, None]
+    data = {}
+    for c in (1, 3):
+        values = rng.uniform(0.05, 2.0, (300, c))
+        s = SampleSet(wi, wo, values, sigma=0.03 * values, mask=rng.uniform(size=values.shape) > 0.1)
+        data[c] = {k: jnp.asarray(v) for k, v in prepare_data(s, "wls", 320).items()}
+    served = set()
+    for i, model in enumerate(__import__("brdffit.sweep", fromlist=["models"]).models()):
+        c = (1, 3)[i % 2]
+        spec = Spec(get_model(model), c, "wls")
+        if not uncertainty._projectable(spec):
+            continue
+        served.add(c)
+        layout, d = spec.layout, data[c]
+        x = jnp.asarray(layout.lower + rng.uniform(0.1, 0.9, layout.size) * (layout.upper - layout.lower))
+
+        def both(z):
+            full = jax.jacfwd(lambda z: residuals(spec, z, d))(z)
+            return uncertainty._projected_normal(spec, z, d), (predict(spec, z, d), full.T @ full)
+
+        (f, jtj), (f_want, want) = jax.jit(both)(x)
+        np.testing.assert_allclose(jtj, want, rtol=1e-9, atol=1e-12 * float(jnp.abs(want).max()), err_msg=model)
+        np.testing.assert_allclose(f, f_want, rtol=1e-12, atol=1e-14, err_msg=model)
+    assert served == {1, 3}
+
+
 def test_normal_equations_of_a_few_rows_are_their_products():
     """Up to lm.SUMS rows are summed as products (fused), more as a matrix product: the same numbers either way."""
     from brdffit.fitting.lm import SUMS, normal_equations

@@ -94,17 +94,23 @@ def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, see
 # --- solution -> result ---------------------------------------------------------------------------
 def result_of(spec: Spec, samples: SampleSet, x, summ: Mapping, steps: int, result: int, optimizer: str,
               seconds: float, starts: int = 1, start_costs=(), batch: bool = False,
-              outcome: Outcome | None = None) -> FitResult:
+              outcome: Outcome | None = None, errors=None) -> FitResult:
     """The :class:`FitResult` of a solution ``x`` and its uncertainty summary (host-side formatting only).
 
     ``outcome`` is the search that found x, where one ran: a best cost that the
     further starts found, and only one of them, is reported as a warning.
+    ``errors``: (standard errors, correlations, eigen-decomposition of the
+    normal matrix) where a batch took them for its whole chunk at once.
     """
     layout = spec.layout
     x = np.asarray(x, float)
     labels = layout.labels
-    sd, corr = stderr_and_corr(summ)
-    warns = identifiability_warnings(labels, summ, corr)
+    if errors is None:
+        sd, corr = stderr_and_corr(summ)
+        eig = None
+    else:
+        sd, corr, eig = errors
+    warns = identifiability_warnings(labels, summ, corr, eig)
     rss, n_used = float(summ["rss"]), int(summ["n_used"])
     dof = max(n_used - len(x), 1)
     code = RESULTS(int(result))

@@ -12,10 +12,10 @@ loop's per-call overhead.
 
 Sets are grouped into buckets of equal channel count and padded size (each
 bucket compiles once), and processed ``chunk`` sets at a time; on one device a
-chunk's compiled calls run as equal slices of its sets in threads side by side,
-one per core (:func:`_split`); with several devices a chunk is sharded along the
-batch axis with ``jax.sharding`` (XLA partitions the vmapped calls; no scheduler
-of ours).
+chunk is cut into equal parts, one per core, each fitted from data to results
+in a thread of its own (:func:`_fit_parts`); with several devices a chunk is
+sharded along the batch axis with ``jax.sharding`` (XLA partitions the vmapped
+calls; no scheduler of ours).
 """
 
 from __future__ import annotations
@@ -36,10 +36,11 @@ from .problem import Spec, bucket, check_enough_samples, one_set, prepare_stack
 from .solvers import mapped_fn as _batched
 from .solvers import scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, to_unit
+from .uncertainty import stderr_and_corr
 
 
 def threads() -> int:
-    """Threads a chunk's compiled calls are split over: the CPUs this process may use (``BRDFFIT_THREADS``)."""
+    """Threads a chunk's parts are fitted in, side by side: the CPUs this process may use (``BRDFFIT_THREADS``)."""
     env = os.environ.get("BRDFFIT_THREADS")
     if env:
         return max(1, int(env))
@@ -52,61 +53,24 @@ def threads() -> int:
 _POOL: dict = {}
 
 
-class Parts(tuple):
-    """A chunk's data already cut into :func:`_ways` slices of its sets and put on the device, one per thread:
-    :func:`_split` hands each thread its own (slicing one device array per call and array measured 0.4 ms each,
-    88 of them for 100 sets: a tenth of the batch)."""
-
-
 def _ways(n: int) -> int:
-    """Slices of ``n`` sets :func:`_split` runs side by side: :func:`threads`, or two halves where that does not
-    divide ``n``, or one call when ``n`` is odd."""
-    k = threads()
-    if n % k:
-        k = 2 if k > 1 and n % 2 == 0 else 1
-    return k
-
-
-def _slices(tree, k: int) -> list:
-    n = len(jax.tree_util.tree_leaves(tree)[0])
-    m = n // k
-    return [jax.tree_util.tree_map(lambda a, i=i: a[i * m:(i + 1) * m] if np.ndim(a) else a, tree) for i in range(k)]
-
-
-def put(tree) -> Parts:
-    """``tree`` (host arrays stacked along the set axis) on the device, as the slices :func:`_split` uses."""
-    n = len(jax.tree_util.tree_leaves(tree)[0])
-    return Parts(jax.device_put(part) for part in _slices(tree, _ways(n)))
-
-
-def _split(fn, *args):
-    """``fn`` (a compiled function mapped over the leading, set axis) on :func:`_ways` equal slices of the
-    sets at once, one thread each, the results joined; an argument given as :class:`Parts` is sliced already.
+    """Parts of a chunk of ``n`` sets fitted side by side (:func:`_fit_parts`): :func:`threads`, or two halves
+    where that does not divide ``n``, or one when ``n`` is odd.
 
     Measured on 64 cook_torrance sets of 2,560 x 3 values on this 2-core machine: the solve of all 64 in one call
     took 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
     over the cores; the many small steps of an iterative solve run on one, so independent sets are run side by
     side.
     """
-    plain = [a for a in args if not isinstance(a, Parts)]
-    k = _ways(len(jax.tree_util.tree_leaves(plain)[0])) if plain else len(args[0])
-    cut = [a if isinstance(a, Parts) else _slices(a, k) for a in args]
-    if any(len(c) != k for c in cut):  # pragma: no cover - Parts are made by put() for the same sets
-        raise ValueError("batch: data slices do not match the sets")
-    if k == 1:
-        return fn(*(c[0] for c in cut))
-    pool = _POOL.get(k)
-    if pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = _POOL[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="brdffit-batch")
-    outs = list(pool.map(lambda i: jax.tree_util.tree_map(np.asarray, fn(*(c[i] for c in cut))), range(k)))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *outs)
+    k = threads()
+    if n % k:
+        k = 2 if k > 1 and n % 2 == 0 else 1
+    return k
 
 
 def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
     """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows."""
-    c = np.asarray(_split(_batched(scan_fn, spec, "scan"), S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
+    c = np.asarray(_batched(scan_fn, spec, "scan")(S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
     return np.where(np.isfinite(c), c, np.inf)
 
 
@@ -132,7 +96,7 @@ def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sh
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
                  sharding=None, on_device=None) -> list[S.Outcome]:
     """:func:`.search.search` for every set of a chunk (``datas``: the sets' host data, ``stacked``: the same
-    stacked along a leading axis, ``on_device``: ``stacked`` already on the device as :func:`put` cuts it, so that
+    stacked along a leading axis, ``on_device``: ``stacked`` already on the device, so that
     the solves do not copy it again)."""
     rows = S.scan_rows(stacked)
     ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device)
@@ -146,7 +110,7 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
         solve = solve_fn(spec, S._method(spec, method), max_steps, batched=True, continuation=False).fn
         sol = solve(*jax.device_put(args, sharding))
     else:
-        sol = _split(_batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False), *args)
+        sol = _batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False)(*args)
     xs, cost, steps, res = (np.asarray(a) for a in (sol.x, sol.cost, sol.steps, sol.result))
     cost = np.where(np.isfinite(cost), cost, np.inf)
     out = []
@@ -155,6 +119,29 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
         out.append(S.conclude(spec, sets[i], datas[i], datas[i], cands, unit, minima, first, xs[i, :n], cost[i, :n],
                               steps[i, :n], res[i, :n], seed, max_steps, method))
     return out
+
+
+def _fit_parts(prepare, fit_part, group: list, k: int) -> list:
+    """``fit_part`` of ``k`` equal parts of ``group``, each in a thread of its own from data to results.
+
+    Split phase by phase (each compiled call on equal slices in threads), both threads waited for each other after every compiled call, and a
+    core stood idle while the host took its decisions between phases and formatted the results.  A part of the
+    sets per thread, from start to end, lets one thread's host work run while the other's compiled calls do
+    (XLA's calls release the GIL); each part's data are prepared here, the second while the first part runs.
+    The compiled calls are the same (one part's sets each), so are the results.  Measured on 100 cook_torrance
+    sets of 2,500 x 3, alternating, median of 9 batches in three rounds: 103, 113, 128 ms against 115, 134, 139 ms.
+    """
+    m = len(group) // k
+    pool = _POOL.get(k)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _POOL[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="brdffit-part")
+    futures = []
+    for i in range(k):  # each part's data prepared here, while the parts before it run
+        part = group[i * m:(i + 1) * m]
+        futures.append(pool.submit(fit_part, part, prepare(part)))
+    return [r for f in futures for r in f.result()]
 
 
 #: chunk sizes above this are rounded up to a multiple of it: few compiled shapes, little padding
@@ -202,12 +189,14 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     (Default 128: 100 cook_torrance sets of 2,500 x 3 in one chunk of 104
     measured 0.18-0.23 s against 0.23-0.30 s for 2 x 56 with 64, alternating.)
     """
+    from ..resources import reuse_freed_memory
     from .api import _check_options, check_memory, result_of, whole
 
     model = get_model(model)
     if not sets:
         return []
     _check_options("auto", loss, starts, max_steps)
+    reuse_freed_memory()
     whole("chunk", chunk)
     for s in sets:
         check_enough_samples(s, model)
@@ -228,35 +217,50 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     for (c, n_pad), idx in groups.items():
         spec = Spec(model, c, loss)
         size = max(n_dev, (_chunk_size(len(idx), chunk, fixed_chunk) + n_dev - 1) // n_dev * n_dev)
-        if sharding is None and size > 1 and size % 2 and threads() > 1:  # even: two halves side by side (_split)
+        if sharding is None and size > 1 and size % 2 and threads() > 1:  # even: two halves side by side
             size += 1
         size = _fitting_size(spec, n_pad, S.FIRST + starts - 1, size, n_dev, max_memory)
         check_memory(spec, n_pad, S.FIRST + starts - 1, size, max_memory)
         extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
-        for begin in range(0, len(idx), size):
-            t0 = time.perf_counter()
-            part = idx[begin:begin + size]
-            group = [sets[i] for i in part]
-            group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
-            stacked = prepare_stack(group, loss, n_pad, use_weights=use_weights, loss_scale=loss_scale)
+
+        def prepare(group):
+            return time.perf_counter(), prepare_stack(group, loss, n_pad, use_weights=use_weights,
+                                                      loss_scale=loss_scale)
+
+        def fit_part(group, prepared):
+            """The results of ``group`` (a chunk, or a part of one), every set's a :class:`FitResult`."""
+            t0, stacked = prepared
             datas = [one_set(stacked, i) for i in range(len(group))]
-            dev = put(stacked) if sharding is None else None  # once for the solves and the summary
+            dev = jax.device_put(stacked) if sharding is None else None  # once for the solves and the summary
             outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev)
             has_sigma = np.array([s.sigma is not None for s in group])
             xs = np.stack([o.x for o in outs])
             summarize = _batched(summary_fn, spec, "summary")
-            summ = _split(summarize, xs, dev, has_sigma) if sharding is None else summarize.fn(
+            summ = summarize(xs, dev, has_sigma) if sharding is None else summarize.fn(
                 *jax.device_put((xs, stacked, has_sigma), sharding))
             summ = {k: np.asarray(v) for k, v in summ.items()}
-            per = (time.perf_counter() - t0) / len(part)
+            # the standard errors, correlations and eigen-decompositions of all sets in one numpy call each
+            sd, corr = stderr_and_corr(summ)
+            ev, vec = np.linalg.eigh(summ["normal"])
+            per = (time.perf_counter() - t0) / len(group)
+            return [result_of(spec, s, o.x, {k: v[j] for k, v in summ.items()}, o.steps, o.result, method, per,
+                              starts, o.costs if len(o.costs) > 1 else (), batch=True, outcome=o,
+                              errors=(sd[j], corr[j], (ev[j], vec[j]))) for j, (s, o) in enumerate(zip(group, outs))]
+
+        method = "varpro" if S._method(spec, None) == "varpro" else "lm"
+        for begin in range(0, len(idx), size):
+            part = idx[begin:begin + size]
+            group = [sets[i] for i in part]
+            group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
+            k = _ways(size) if sharding is None else 1
+            if k == 1:
+                done = fit_part(group, prepare(group))
+            else:  # each thread a part of the sets from start to end (see _fit_parts)
+                done = _fit_parts(prepare, fit_part, group, k)
             for j, i in enumerate(part):
-                o = outs[j]
-                r = result_of(spec, sets[i], o.x, {k: v[j] for k, v in summ.items()}, o.steps, o.result, "varpro"
-                              if S._method(spec, None) == "varpro" else "lm", per, starts,
-                              o.costs if len(o.costs) > 1 else (), batch=True, outcome=o)
-                results[i] = r
+                results[i] = done[j]
                 if on_result is not None:
-                    on_result(i, r)
+                    on_result(i, done[j])
             bar.update(len(part))
     bar.close()
     if any(r is None for r in results):  # pragma: no cover - every index belongs to one group

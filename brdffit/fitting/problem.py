@@ -123,11 +123,13 @@ def prepare_data(samples: SampleSet, loss: str, n_pad: int | None = None, use_we
 
 def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_scale: float | None = None) -> dict:
     """:func:`prepare_data` of sets of one channel count, stacked along a leading axis (a batch's chunk), each
-    written straight into its row of the stacked arrays."""
+    written straight into its row of the stacked arrays (views of one block, every entry written once)."""
     b, c = len(sets), sets[0].n_channels
-    out = {k: (np.ones if k in ("iz", "oz") else np.zeros)((b, n_pad)) for k in ("ix", "iy", "iz", "ox", "oy", "oz")}
-    out.update({k: np.zeros((b, n_pad, c)) for k in ("y", "w", "m")})
-    out["cos_i"], out["scale"] = np.zeros((b, n_pad)), np.empty(b)
+    block = np.empty((7 + 3 * c, b, n_pad))
+    names = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
+    out = {k: block[i] for i, k in enumerate(names)}
+    out.update({k: block[7 + j * c:7 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
+    out["scale"] = np.empty(b)
     for i, samples in enumerate(sets):
         n = samples.n
         w = samples.mask.astype(float)
@@ -147,6 +149,9 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
         out["m"][i, :n] = samples.mask
         out["cos_i"][i, :n] = cos_i
         out["scale"][i] = default_loss_scale(samples) if loss_scale is None else float(loss_scale)
+        if n < n_pad:  # padding rows: zero weight, both directions along the normal (finite in every model)
+            for k in names + ("y", "w", "m"):
+                out[k][i, n:] = 1.0 if k in ("iz", "oz") else 0.0
     return out
 
 

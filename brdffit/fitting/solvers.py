@@ -17,6 +17,7 @@ Built-in models are kept on disk as exported modules (:mod:`brdffit.aot`).
 from __future__ import annotations
 
 import functools
+import threading
 
 import numpy as np
 
@@ -129,6 +130,7 @@ def scan_fn(spec: Spec):
 
 
 _MAPPED: dict = {}
+_MAPPED_LOCK = threading.Lock()
 
 
 def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
@@ -143,10 +145,13 @@ def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
     key = (name, spec, fn_args)
     fn = _MAPPED.get(key)
     if fn is None:
-        inner = fn_of_spec(spec, *fn_args)
-        fn = _MAPPED[key] = cached(f"mapped/{name}/{spec.key}/{fn_args}",
-                                   build=lambda: jax.jit(lambda *a: jax.lax.map(lambda z: inner.fn(*z), a)),
-                                   enabled=is_builtin(spec.model))
+        with _MAPPED_LOCK:  # a batch's parts ask from threads at once: one function, compiled once
+            fn = _MAPPED.get(key)
+            if fn is None:
+                inner = fn_of_spec(spec, *fn_args)
+                fn = _MAPPED[key] = cached(f"mapped/{name}/{spec.key}/{fn_args}",
+                                           build=lambda: jax.jit(lambda *a: jax.lax.map(lambda z: inner.fn(*z), a)),
+                                           enabled=is_builtin(spec.model))
     return fn
 
 

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._deferred import jnp
+from .._deferred import jax, jnp
+from . import varpro
 from .linalg import spd_inverse
 from .lm import jacobian_rows, normal_equations
 from .problem import Spec, jacobian_groups, predict, residuals
@@ -38,17 +39,22 @@ def summary(spec: Spec, x, d, has_sigma):
     """
     layout = spec.layout
     lo, hi = jnp.asarray(layout.lower), jnp.asarray(layout.upper)
-    f = predict(spec, x, d)
-    # one tangent per parameter, not per entry (jacobian_groups), as the solver's Jacobian
-    groups = jacobian_groups(spec)
-    r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups)
     m = d["m"]
+    if _projectable(spec):
+        f, jtj = _projected_normal(spec, x, d)
+        r = d["w"] * (f - d["y"])
+        rss = jnp.sum(r * r)
+    else:
+        f = predict(spec, x, d)
+        # one tangent per parameter, not per entry (jacobian_groups), as the solver's Jacobian
+        groups = jacobian_groups(spec)
+        r, _, jac_t = jacobian_rows(lambda z: (residuals(spec, z, d), ()), x, groups)
+        # the normal equations of [r J] (lm.normal_equations); the values' error and count as sums of their own,
+        # which XLA fuses with the model (as rows of the product, cook_torrance's summary measured 2.0-2.7 ms
+        # against 1.7-1.8 ms)
+        zz = normal_equations(jnp.concatenate([r[None], jac_t], axis=0), groups)
+        rss, jtj = zz[0, 0], zz[1:, 1:]
     err = jnp.where(m > 0, f - d["y"], 0.0)
-    # the normal equations of [r J] (lm.normal_equations); the values' error and count as sums of their own,
-    # which XLA fuses with the model (as rows of the product, cook_torrance's summary measured 2.0-2.7 ms against
-    # 1.7-1.8 ms)
-    zz = normal_equations(jnp.concatenate([r[None], jac_t], axis=0), groups)
-    rss, jtj = zz[0, 0], zz[1:, 1:]
     n_used = jnp.sum(m)
     span = hi - lo
     at_bound = (x <= lo + 1e-8 * span) | (x >= hi - 1e-8 * span)
@@ -69,33 +75,93 @@ def summary(spec: Spec, x, d, has_sigma):
             "normal": normal}
 
 
+def _projectable(spec: Spec) -> bool:
+    """Whether the model is affine in its projected parameters with one basis for all channels and something
+    else to iterate on (:mod:`.varpro`): its normal matrix then comes from :func:`_projected_normal`."""
+    sp = varpro.split(spec)
+    return varpro.can_project(spec) and not sp.channel_theta and bool(sp.theta_idx)
+
+
+def _projected_normal(spec: Spec, x, d):
+    """The prediction f (N, C) and J'J (P, P) at x of a model f = B0 + sum_k a_k B_k (:mod:`.varpro`).
+
+    The Jacobian's columns in channel c are the basis rows B_k (for a_k of channel c) and, for each shape
+    parameter t_j, dB0/dt_j + sum_k a_kc dB_k/dt_j: linear combinations of the rows U = [B_k, dB0/dt_j,
+    dB_k/dt_j], which one evaluation of the basis with the J shape tangents gives.  So every sum of J'J is a
+    combination of the weighted sums S_c = sum_n w_nc^2 U U' (one product of the rows' pairs with w^2, as
+    :func:`.varpro._gram`).  Measured on cook_torrance, 10,000 x 3 (jitted, median of 50): the summary through
+    the full model's Jacobian (three tangents, then their (C, 4, N) products) took 2.6 ms, this way 1.04 ms; J'J
+    equal to 1e-15 for every such built-in model.
+    """
+    sp = varpro.split(spec)
+    tidx = np.array(sp.theta_idx, int)
+    k, nj, c = len(sp.affine), len(tidx), spec.n_channels
+    a = jnp.stack([x[np.array(ix)] for ix in sp.affine_idx])  # (K, C)
+    tangents = jnp.eye(nj, dtype=x.dtype)
+    (b0, bt), (db0, dbt) = jax.vmap(lambda e: jax.jvp(lambda t: varpro.offset_and_basis(spec, t, d),
+                                                      (x[tidx],), (e,)), out_axes=((None, None), 0))(tangents)
+    u = jnp.concatenate([bt, db0, dbt.reshape(nj * k, -1)])  # (M, N): M = K + J + J K
+    n_u = u.shape[0]
+    pairs = [(i, j) for i in range(n_u) for j in range(i, n_u)]
+    prod = jnp.stack([u[i] * u[j] for i, j in pairs]) @ (d["w"] ** 2)  # (pairs, C)
+    at = np.zeros((n_u, n_u), int)
+    for q, (i, j) in enumerate(pairs):
+        at[i, j] = at[j, i] = q
+    s = jnp.moveaxis(prod[at], -1, 0)  # (C, M, M)
+    # the columns' coefficients on U, per channel: (C, K + J, M)
+    lin = np.zeros((k + nj, n_u))
+    lin[np.arange(k + nj), np.arange(k + nj)] = 1.0
+    coef = jnp.broadcast_to(jnp.asarray(lin, x.dtype), (c, k + nj, n_u))
+    rows = k + np.arange(nj)[:, None]
+    cols = k + nj + np.arange(nj)[:, None] * k + np.arange(k)[None, :]  # dB_k/dt_j
+    coef = coef.at[:, rows, cols].set(jnp.broadcast_to(a.T[:, None, :], (c, nj, k)))
+    block = jnp.einsum("cpu,cuv,cqv->cpq", coef, s, coef)  # (C, K + J, K + J): each channel's J'J
+    # each flat entry's local column and its channels (a colour entry: its own; a shape parameter: all)
+    local = np.zeros(spec.layout.size, int)
+    mask = np.zeros((spec.layout.size, c))
+    for kk, idx in enumerate(sp.affine_idx):
+        local[np.array(idx)] = kk
+        mask[np.array(idx), np.arange(c)] = 1.0
+    local[tidx] = k + np.arange(nj)
+    mask[tidx] = 1.0
+    mk = jnp.asarray(mask, x.dtype)
+    jtj = jnp.einsum("ic,jc,cij->ij", mk, mk, block[:, local][:, :, local])
+    f = b0[:, None] + sum(bt[kk][:, None] * a[kk][None, :] for kk in range(k))
+    return f, jtj
+
+
 def stderr_and_corr(s: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Standard errors (NaN on a bound, inf where the data do not depend on a parameter) and correlations."""
+    """Standard errors (NaN on a bound, inf where the data do not depend on a parameter) and correlations; of
+    one summary, or of a chunk's summaries stacked along leading axes (one numpy call for the chunk)."""
     cov = np.asarray(s["cov"])
-    sd = np.sqrt(np.abs(np.diagonal(cov)))
+    sd = np.sqrt(np.abs(np.diagonal(cov, axis1=-2, axis2=-1)))
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(sd, sd)
+        corr = cov / (sd[..., :, None] * sd[..., None, :])
     sd = np.where(np.asarray(s["col_ok"]), sd, np.inf)
-    sd[np.asarray(s["at_bound"])] = np.nan
+    sd = np.where(np.asarray(s["at_bound"]), np.nan, sd)
     return sd, corr
 
 
-def identifiability_warnings(labels, s: dict, corr: np.ndarray) -> list[str]:
-    """Words for the parameters the data cannot determine, and for strong correlations."""
+def identifiability_warnings(labels, s: dict, corr: np.ndarray, eig=None) -> list[str]:
+    """Words for the parameters the data cannot determine, and for strong correlations.
+
+    ``eig``: the eigen-decomposition (values, vectors) of ``s["normal"]`` where the caller took it already (a
+    batch takes all of a chunk's in one call)."""
     out = []
     col_ok = np.asarray(s["col_ok"])
     bad = [lab for lab, ok in zip(labels, col_ok) if not ok]
     if bad:
         out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
-    ev, vec = np.linalg.eigh(np.asarray(s["normal"]))
+    ev, vec = np.linalg.eigh(np.asarray(s["normal"])) if eig is None else eig
     for k in np.flatnonzero(ev < CONDITION * max(ev.max(initial=0.0), 1e-300)):
         names = [lab for lab, v in zip(labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
         if len(names) > 1:
             out.append(f"not identifiable from these samples: only a combination of {', '.join(names)} is "
                        f"determined (normal matrix condition > {1 / CONDITION:.0e})")
     with np.errstate(invalid="ignore"):
-        strong = np.triu(np.isfinite(corr) & (np.abs(corr) > STRONG_CORRELATION), 1)  # a few, or none
-    for i, j in zip(*np.nonzero(strong)):
-        if labels[i] not in bad and labels[j] not in bad:
-            out.append(f"{labels[i]} and {labels[j]} are strongly correlated (r = {corr[i, j]:+.4f})")
+        strong = np.isfinite(corr) & (np.abs(corr) > STRONG_CORRELATION)
+    if strong.any():
+        for i, j in zip(*np.nonzero(np.triu(strong, 1))):
+            if labels[i] not in bad and labels[j] not in bad:
+                out.append(f"{labels[i]} and {labels[j]} are strongly correlated (r = {corr[i, j]:+.4f})")
     return out
