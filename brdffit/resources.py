@@ -12,6 +12,7 @@ the machine has available now, or with the limit the user gives
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 
@@ -121,9 +122,7 @@ def render_bytes(width: int, height: int, panels: int = 1) -> int:
 MMAP_THRESHOLD = 32 << 20
 #: free memory at the top of the heap beyond this goes back to the system
 TRIM_THRESHOLD = 256 << 20
-_TUNED: list = []
-
-
+@functools.cache
 def reuse_freed_memory() -> bool:
     """Let glibc keep freed blocks of up to :data:`MMAP_THRESHOLD` for reuse instead of returning them to the
     system at once; once per process, on Linux with glibc (``BRDFFIT_MALLOC=0`` leaves malloc as it is).
@@ -131,20 +130,16 @@ def reuse_freed_memory() -> bool:
     A batch allocates the same large temporaries chunk after chunk (the stacked data, the scan's rows: 0.2-17
     MB).  By its default rule glibc maps each of those afresh and unmaps it when freed, so the system hands
     back and zeroes their pages every time: measured, 800-1,400 page faults and 17-37 ms of system time per
-    fit_batch of 100 cook_torrance sets of 2,500 x 3 (a tenth to a quarter of the batch), against 116 faults
-    and 2.9 ms so.  The cost: up to TRIM_THRESHOLD of freed memory may stay with the process.
+    fit_batch of 100 cook_torrance sets of 2,500 x 3 (a tenth to a quarter of the batch), against 10-300 faults
+    and 5-11 ms with these thresholds.  The cost: up to TRIM_THRESHOLD of freed memory may stay with the process.
     """
-    if _TUNED:
-        return _TUNED[0]
-    ok = False
-    if os.environ.get("BRDFFIT_MALLOC", "1") != "0":
-        try:
-            import ctypes
+    if os.environ.get("BRDFFIT_MALLOC", "1") == "0":
+        return False
+    try:
+        import ctypes
 
-            libc = ctypes.CDLL("libc.so.6")
-            # M_MMAP_THRESHOLD (-3) and M_TRIM_THRESHOLD (-1) of <malloc.h>
-            ok = bool(libc.mallopt(-3, MMAP_THRESHOLD)) and bool(libc.mallopt(-1, TRIM_THRESHOLD))
-        except (OSError, AttributeError):  # not glibc: its malloc keeps its own rules
-            ok = False
-    _TUNED.append(ok)
-    return ok
+        libc = ctypes.CDLL("libc.so.6")
+        # M_MMAP_THRESHOLD (-3) and M_TRIM_THRESHOLD (-1) of <malloc.h>
+        return bool(libc.mallopt(-3, MMAP_THRESHOLD)) and bool(libc.mallopt(-1, TRIM_THRESHOLD))
+    except (OSError, AttributeError):  # not glibc: its malloc keeps its own rules
+        return False

@@ -124,12 +124,13 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
 def _fit_parts(prepare, fit_part, group: list, k: int) -> list:
     """``fit_part`` of ``k`` equal parts of ``group``, each in a thread of its own from data to results.
 
-    Split phase by phase (each compiled call on equal slices in threads), both threads waited for each other after every compiled call, and a
-    core stood idle while the host took its decisions between phases and formatted the results.  A part of the
-    sets per thread, from start to end, lets one thread's host work run while the other's compiled calls do
-    (XLA's calls release the GIL); each part's data are prepared here, the second while the first part runs.
-    The compiled calls are the same (one part's sets each), so are the results.  Measured on 100 cook_torrance
-    sets of 2,500 x 3, alternating, median of 9 batches in three rounds: 103, 113, 128 ms against 115, 134, 139 ms.
+    Split phase by phase (each compiled call on equal slices in threads), both threads waited for each other
+    after every compiled call, and a core stood idle while the host took its decisions between phases and
+    formatted the results.  A part of the sets per thread, from start to end, lets one thread's host work run
+    while the other's compiled calls do (XLA's calls release the GIL); each part's data are prepared here, the
+    second while the first part runs.  The compiled calls are the same (one part's sets each), so are the
+    results.  Measured on 100 cook_torrance sets of 2,500 x 3, alternating, median of 9 batches in three rounds:
+    103, 113, 128 ms against 115, 134, 139 ms.
     """
     m = len(group) // k
     pool = _POOL.get(k)

@@ -106,7 +106,16 @@ def normal_equations(rows, groups=None):
     s = jnp.einsum("can,cbn->cab", z, z)  # (C, Q + G, Q + G)
     at = np.concatenate([np.arange(q), q + np.asarray(group)])
     m = np.concatenate([np.ones((q, c)), np.asarray(mask)])  # (Q + P, C)
-    return jnp.einsum("jc,kc,cjk->jk", jnp.asarray(m, rows.dtype), jnp.asarray(m, rows.dtype), s[:, at][:, :, at])
+    return channel_sums_to_flat(s, at, m)
+
+
+def channel_sums_to_flat(s, at, mask):
+    """The (P, P) matrix of sums over all residuals from per-channel sums ``s`` (C, L, L) over L local columns:
+    flat entry j is local column ``at[j]`` in the channels of ``mask[j]`` (C,), so that entry (j, k) is
+    sum_c mask[j, c] mask[k, c] s[c, at[j], at[k]] (a colour entry lives in its own channel, a shape
+    parameter in all)."""
+    m = jnp.asarray(mask, s.dtype)
+    return jnp.einsum("jc,kc,cjk->jk", m, m, s[:, at][:, :, at])
 
 
 def _evaluate(fun, x, args, groups=None):

@@ -125,6 +125,8 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
     """:func:`prepare_data` of sets of one channel count, stacked along a leading axis (a batch's chunk), each
     written straight into its row of the stacked arrays (views of one block, every entry written once)."""
     b, c = len(sets), sets[0].n_channels
+    # the arrays are views of one block: allocating and first touching eleven arrays measured 10.5-13 ms for 104
+    # sets of 2,560 x 3, one block 6 ms
     block = np.empty((7 + 3 * c, b, n_pad))
     names = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
     out = {k: block[i] for i, k in enumerate(names)}

@@ -17,7 +17,7 @@ import numpy as np
 from .._deferred import jax, jnp
 from . import varpro
 from .linalg import spd_inverse
-from .lm import jacobian_rows, normal_equations
+from .lm import channel_sums_to_flat, jacobian_rows, normal_equations
 from .problem import Spec, jacobian_groups, predict, residuals
 
 #: a normal-matrix eigenvalue this small against the largest marks a combination the data cannot determine
@@ -124,8 +124,7 @@ def _projected_normal(spec: Spec, x, d):
         mask[np.array(idx), np.arange(c)] = 1.0
     local[tidx] = k + np.arange(nj)
     mask[tidx] = 1.0
-    mk = jnp.asarray(mask, x.dtype)
-    jtj = jnp.einsum("ic,jc,cij->ij", mk, mk, block[:, local][:, :, local])
+    jtj = channel_sums_to_flat(block, local, mask)
     f = b0[:, None] + sum(bt[kk][:, None] * a[kk][None, :] for kk in range(k))
     return f, jtj
 
