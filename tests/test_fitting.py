@@ -218,6 +218,49 @@ def test_batch_threads_split_a_chunk_without_changing_results(monkeypatch):
         assert a.converged and b.converged and a.warnings == b.warnings
 
 
+def test_a_chunks_padding_is_skipped_and_shared_by_its_parts(monkeypatch):
+    """A chunk padded to its compiled size: the padding sets are skipped by the compiled calls (zeros out, the
+    live sets' numbers unchanged), the parts share them (5 sets in 2 parts of 3: 3 + 2 live), and the results
+    are the single fits', a conductor's (its surrogate's batch padded too) as well."""
+    import jax
+
+    from brdffit.fitting import batch as B
+    from brdffit.fitting.problem import Spec, prepare_stack
+    from brdffit.fitting.solvers import mapped_fn, summary_fn
+
+    sets = [_synthetic("cook_torrance", {"kd": 0.1 + 0.1 * i, "f0": 0.05, "roughness": 0.2 + 0.1 * i}, n=300,
+                       noise=0.01, seed=i) for i in range(5)]
+    spec = Spec(brdffit.get_model("cook_torrance"), sets[0].n_channels, "wls")
+    stacked = prepare_stack(sets[:2], "wls", 512)
+    xs = np.stack([fitting.fit(s, "cook_torrance").x for s in sets[:2]])
+    has_sigma = np.ones(2, bool)
+    out = mapped_fn(summary_fn, spec, "summary")(np.array([True, False]), xs, jax.device_put(stacked), has_sigma)
+    one = summary_fn(spec)(xs[0], {k: v[0] for k, v in stacked.items()}, np.asarray(True))
+    for k, v in out.items():
+        np.testing.assert_allclose(np.asarray(v)[0], np.asarray(one[k]), rtol=1e-12, atol=1e-300)
+        assert not np.any(np.asarray(v)[1]), k
+    seen = []
+    monkeypatch.setenv("BRDFFIT_THREADS", "2")
+    real = B._fit_parts
+
+    def spy(prepare, fit_part, group, size, k):
+        seen.append((len(group), size, k))
+        return real(prepare, lambda g, p, n: (seen.append((len(g), n)), fit_part(g, p, n))[1], group, size, k)
+
+    monkeypatch.setattr(B, "_fit_parts", spy)
+    batch = fitting.fit_batch(sets, "cook_torrance", progress=False)
+    assert seen == [(5, 6, 2), (3, 3), (3, 2)], seen
+    for s, b in zip(sets, batch):
+        single = fitting.fit(s, "cook_torrance")
+        np.testing.assert_allclose(b.x, single.x, rtol=1e-9, atol=1e-12)
+        assert b.converged == single.converged and b.warnings == single.warnings
+    metals = [_synthetic("ggx_conductor", {"kd": 0.02, "eta": [0.2, 0.9, 1.1], "k": [3.9, 2.4, 2.2],
+                                            "alpha_x": 0.2 + 0.1 * i, "alpha_y": 0.3},
+                         n=300, noise=0.01, seed=i) for i in range(3)]
+    for s, b in zip(metals, fitting.fit_batch(metals, "ggx_conductor", progress=False)):
+        np.testing.assert_allclose(b.x, fitting.fit(s, "ggx_conductor").x, rtol=1e-6, atol=1e-9)
+
+
 def test_a_batch_keeps_freed_memory_for_reuse_unless_told_not_to():
     """fit_batch sets glibc's mmap and trim thresholds once (resources.reuse_freed_memory: chunk after chunk
     of the same large temporaries were mapped, zeroed and unmapped again); BRDFFIT_MALLOC=0 leaves malloc as it

@@ -68,49 +68,60 @@ def _ways(n: int) -> int:
     return k
 
 
-def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
-    """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows."""
-    c = np.asarray(_batched(scan_fn, spec, "scan")(S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
+def _costs(spec: Spec, cands: np.ndarray, rows: dict, live: np.ndarray) -> np.ndarray:
+    """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows (of the ``live`` sets; the
+    padding's are 0)."""
+    c = np.asarray(_batched(scan_fn, spec, "scan")(live, S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
     return np.where(np.isfinite(c), c, np.inf)
 
 
-def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device=None):
-    """Per set: (candidates, unit coordinates, local-minimum mask), as :func:`.search.candidates` gives them."""
+def _padded(a: np.ndarray, size: int) -> np.ndarray:
+    """``a`` (n, ...) padded to ``size`` rows with copies of its first."""
+    return a if len(a) == size else np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)])
+
+
+def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sharding, live, on_device=None):
+    """Per live set: (candidates, unit coordinates, local-minimum mask), as :func:`.search.candidates` gives
+    them."""
+    n = int(live.sum())
     if spec.model.surrogate is not None:
         bests = batch_search(S.surrogate_spec(spec), sets, datas, stacked, seed, max_steps, sharding=sharding,
-                             on_device=on_device)
-        cands = np.stack([S.surrogate_starts(spec, b.x) for b in bests])
-        per = _costs(spec, cands, rows)
-        return [S.rank_surrogate(spec, c, p) for c, p in zip(cands, per)]
+                             on_device=on_device, live=live)
+        cands = _padded(np.stack([S.surrogate_starts(spec, b.x) for b in bests]), len(live))
+        per = _costs(spec, cands, rows, live)
+        return [S.rank_surrogate(spec, c, p) for c, p in zip(cands[:n], per)]
     w = S.wls_spec(spec)
     if w is not None:
-        bests = batch_search(w, sets, datas, stacked, seed, max_steps, sharding=sharding, on_device=on_device)
+        bests = batch_search(w, sets, datas, stacked, seed, max_steps, sharding=sharding, on_device=on_device,
+                             live=live)
         return [(b.x[None], to_unit(spec.layout, b.x)[None], np.ones(1, bool)) for b in bests]
     cands, unit, idx = S.grid_base(spec, rows, seed)
     if idx.size == 0:
-        return [(c, unit, np.ones(1, bool)) for c in cands]
-    total = _costs(spec, cands, rows).sum(axis=-1)
-    return S.rank_grids(cands, unit, total, spec, idx)
+        return [(c, unit, np.ones(1, bool)) for c in cands[:n]]
+    total = _costs(spec, cands, rows, live).sum(axis=-1)
+    return S.rank_grids(cands[:n], unit, total[:n], spec, idx)
 
 
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
-                 sharding=None, on_device=None) -> list[S.Outcome]:
+                 sharding=None, on_device=None, live=None) -> list[S.Outcome]:
     """:func:`.search.search` for every set of a chunk (``datas``: the sets' host data, ``stacked``: the same
     stacked along a leading axis, ``on_device``: ``stacked`` already on the device, so that
-    the solves do not copy it again)."""
+    the solves do not copy it again); ``live`` (B,): the sets that are not padding, a leading run (default
+    all).  Returns the live sets' outcomes."""
+    live = np.ones(len(sets), bool) if live is None else live
     rows = S.scan_rows(stacked)
-    ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, on_device)
+    ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, live, on_device)
     firsts = [S.first_starts(c, u, m, extra) for c, u, m in ranked]
     width = max(len(st) for st, _ in firsts)
     # pad each set's starts to the widest with copies of its first start: a copy reaches the same optimum in
     # the same steps, and is left out of the outcome below
-    starts = np.stack([np.concatenate([st, np.repeat(st[:1], width - len(st), axis=0)]) for st, _ in firsts])
+    starts = _padded(np.stack([_padded(st, width) for st, _ in firsts]), len(live))
     args = (starts, stacked if on_device is None else on_device)
     if sharding is not None:  # XLA partitions a vmapped solve over the devices
         solve = solve_fn(spec, S._method(spec, method), max_steps, batched=True, continuation=False).fn
         sol = solve(*jax.device_put(args, sharding))
     else:
-        sol = _batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False)(*args)
+        sol = _batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False)(live, *args)
     xs, cost, steps, res = (np.asarray(a) for a in (sol.x, sol.cost, sol.steps, sol.result))
     cost = np.where(np.isfinite(cost), cost, np.inf)
     out = []
@@ -121,8 +132,9 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
     return out
 
 
-def _fit_parts(prepare, fit_part, group: list, k: int) -> list:
-    """``fit_part`` of ``k`` equal parts of ``group``, each in a thread of its own from data to results.
+def _fit_parts(prepare, fit_part, group: list, size: int, k: int) -> list:
+    """``fit_part`` of ``k`` parts of ``group`` (``size`` sets, the padding included), each in a thread of its
+    own from data to results; the parts share the live sets evenly and are padded to ``size // k``.
 
     Split phase by phase (each compiled call on equal slices in threads), both threads waited for each other
     after every compiled call, and a core stood idle while the host took its decisions between phases and
@@ -131,17 +143,23 @@ def _fit_parts(prepare, fit_part, group: list, k: int) -> list:
     second while the first part runs.  The compiled calls are the same (one part's sets each), so are the
     results.  Measured on 100 cook_torrance sets of 2,500 x 3, alternating, median of 9 batches in three rounds:
     103, 113, 128 ms against 115, 134, 139 ms.
+
+    The padding (copies of a part's first set, skipped by the compiled calls) is shared out too: 100 sets run
+    as two parts of 50 and 2 copies each, not 52 and 48 + 4, so that neither part waits for the other.
     """
-    m = len(group) // k
+    m, q = size // k, -(-len(group) // k)
+    parts = [group[i * q:(i + 1) * q] for i in range(k)]
+    parts = [(p + [p[0]] * (m - len(p)), len(p)) for p in parts if p]
+    if len(parts) == 1:
+        return fit_part(parts[0][0], prepare(parts[0][0]), parts[0][1])
     pool = _POOL.get(k)
     if pool is None:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = _POOL[k] = ThreadPoolExecutor(max_workers=k, thread_name_prefix="brdffit-part")
     futures = []
-    for i in range(k):  # each part's data prepared here, while the parts before it run
-        part = group[i * m:(i + 1) * m]
-        futures.append(pool.submit(fit_part, part, prepare(part)))
+    for part, n in parts:  # each part's data prepared here, while the parts before it run
+        futures.append(pool.submit(fit_part, part, prepare(part), n))
     return [r for f in futures for r in f.result()]
 
 
@@ -228,22 +246,25 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             return time.perf_counter(), prepare_stack(group, loss, n_pad, use_weights=use_weights,
                                                       loss_scale=loss_scale)
 
-        def fit_part(group, prepared):
-            """The results of ``group`` (a chunk, or a part of one), every set's a :class:`FitResult`."""
+        def fit_part(group, prepared, n_live):
+            """The results of the first ``n_live`` sets of ``group`` (a chunk, or a part of one, padded to its
+            compiled size with sets that are skipped), every set's a :class:`FitResult`."""
             t0, stacked = prepared
-            datas = [one_set(stacked, i) for i in range(len(group))]
+            live = np.arange(len(group)) < n_live
+            datas = [one_set(stacked, i) for i in range(n_live)]
             dev = jax.device_put(stacked) if sharding is None else None  # once for the solves and the summary
-            outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev)
+            outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev,
+                                live=live)
             has_sigma = np.array([s.sigma is not None for s in group])
-            xs = np.stack([o.x for o in outs])
+            xs = _padded(np.stack([o.x for o in outs]), len(group))
             summarize = _batched(summary_fn, spec, "summary")
-            summ = summarize(xs, dev, has_sigma) if sharding is None else summarize.fn(
-                *jax.device_put((xs, stacked, has_sigma), sharding))
-            summ = {k: np.asarray(v) for k, v in summ.items()}
+            summ = summarize(live, xs, dev, has_sigma) if sharding is None else summarize.fn(
+                *jax.device_put((live, xs, stacked, has_sigma), sharding))
+            summ = {k: np.asarray(v)[:n_live] for k, v in summ.items()}
             # the standard errors, correlations and eigen-decompositions of all sets in one numpy call each
             sd, corr = stderr_and_corr(summ)
             ev, vec = np.linalg.eigh(summ["normal"])
-            per = (time.perf_counter() - t0) / len(group)
+            per = (time.perf_counter() - t0) / n_live
             return [result_of(spec, s, o.x, {k: v[j] for k, v in summ.items()}, o.steps, o.result, method, per,
                               starts, o.costs if len(o.costs) > 1 else (), batch=True, outcome=o,
                               errors=(sd[j], corr[j], (ev[j], vec[j]))) for j, (s, o) in enumerate(zip(group, outs))]
@@ -251,13 +272,10 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
         method = "varpro" if S._method(spec, None) == "varpro" else "lm"
         for begin in range(0, len(idx), size):
             part = idx[begin:begin + size]
-            group = [sets[i] for i in part]
-            group += [group[0]] * (size - len(part))  # a full chunk: the same compiled shape every time
-            k = _ways(size) if sharding is None else 1
-            if k == 1:
-                done = fit_part(group, prepare(group))
-            else:  # each thread a part of the sets from start to end (see _fit_parts)
-                done = _fit_parts(prepare, fit_part, group, k)
+            # padded to a full chunk (the same compiled shape every time); each thread a part of the sets from
+            # start to end (see _fit_parts)
+            done = _fit_parts(prepare, fit_part, [sets[i] for i in part], size,
+                              _ways(size) if sharding is None else 1)
             for j, i in enumerate(part):
                 results[i] = done[j]
                 if on_result is not None:

@@ -30,6 +30,8 @@ LOSSES = {
 }
 #: losses whose residual is affine in the model's value (variable projection keeps them exact)
 LINEAR_LOSSES = ("wls", "cosine")
+#: losses whose residual depends on the scale (``d["scale"]``, :func:`default_loss_scale`)
+ROBUST_LOSSES = ("huber", "cauchy")
 #: Huber's constant: 95% efficiency at Gaussian noise (Huber 1981)
 HUBER_K = 1.345
 
@@ -132,28 +134,29 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
     out = {k: block[i] for i, k in enumerate(names)}
     out.update({k: block[7 + j * c:7 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
     out["scale"] = np.empty(b)
+    robust = loss in ROBUST_LOSSES
     for i, samples in enumerate(sets):
         n = samples.n
-        w = samples.mask.astype(float)
+        w = out["w"][i, :n]
+        np.copyto(w, samples.mask)
         if samples.sigma is not None:
-            w = w / np.where(samples.sigma > 0, samples.sigma, np.inf)
+            w /= np.where(samples.sigma > 0, samples.sigma, np.inf)
         if use_weights and samples.weights is not None:
-            w = w * np.sqrt(samples.weights)[:, None]
-        cos_i = np.clip(samples.wi[:, 2], 0.0, 1.0)
+            w *= np.sqrt(samples.weights)[:, None]
+        block[0:3, i, :n] = samples.wi.T  # one strided copy per direction, not one per component
+        block[3:6, i, :n] = samples.wo.T
+        cos_i = np.clip(samples.wi[:, 2], 0.0, 1.0, out=block[6, i, :n])
         if loss == "cosine":
-            w = w * cos_i[:, None]
-        for j, k in enumerate(("ix", "iy", "iz")):
-            out[k][i, :n] = samples.wi[:, j]
-        for j, k in enumerate(("ox", "oy", "oz")):
-            out[k][i, :n] = samples.wo[:, j]
+            w *= cos_i[:, None]
         out["y"][i, :n] = np.where(samples.mask, samples.values, 0.0)
-        out["w"][i, :n] = w
         out["m"][i, :n] = samples.mask
-        out["cos_i"][i, :n] = cos_i
-        out["scale"][i] = default_loss_scale(samples) if loss_scale is None else float(loss_scale)
+        # the scale only the robust losses use (their median of the values measured 0.1 ms a set of 2,500 x 3)
+        out["scale"][i] = (default_loss_scale(samples) if robust else 1.0) if loss_scale is None else float(loss_scale)
         if n < n_pad:  # padding rows: zero weight, both directions along the normal (finite in every model)
-            for k in names + ("y", "w", "m"):
-                out[k][i, n:] = 1.0 if k in ("iz", "oz") else 0.0
+            block[0:7, i, n:] = 0.0
+            block[2, i, n:] = block[5, i, n:] = 1.0
+            for k in ("y", "w", "m"):
+                out[k][i, n:] = 0.0
     return out
 
 

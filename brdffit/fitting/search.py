@@ -18,7 +18,7 @@ most conductors.  The search, in the order a fit runs it:
 2. *Grid.*  Otherwise the 1-4 shape parameters (roughness, anisotropy,
    exponents) are scanned on a grid in the unit box (log scale where
    declared), the affine colours solved exactly at each point, on at most
-   512 rows: the 256 brightest samples (a sharp lobe lives in a few of them)
+   256 rows: the 128 brightest samples (a sharp lobe lives in a few of them)
    and an even stride through the rest.
 3. *Starts.*  The best candidate starts the solver.  The best competitive
    local minimum of the scan in another place (at least :data:`MIN_DISTANCE`
@@ -55,11 +55,11 @@ from .varpro import can_project, split
 #: points per axis of the grid over 1, 2 and 3 shape parameters; beyond, a Halton design of HALTON points
 GRID = {1: 48, 2: 16, 3: 8}
 HALTON = 512
-#: rows the scan sees: the brightest PEAK_ROWS and an even stride through the rest.  512, not 1,024: the scan was
-#: the largest part of a batch's compiled work (measured, 100 cook_torrance sets of 2,500 x 3: the chunk's scan
-#: 43-45 ms against 22-23 ms, the batch 0.16-0.18 s against 0.12 s), and the sweeps stayed right (default_fit.py:
-#: 240/240; test_defaults full size)
-SCAN_ROWS, PEAK_ROWS = 512, 256
+#: rows the scan sees: the brightest PEAK_ROWS and an even stride through the rest.  The scan is the largest part
+#: of a batch's compiled work: 1,024 -> 512 rows measured the chunk's scan 43-45 -> 22-23 ms (100 cook_torrance
+#: sets of 2,500 x 3), 512 -> 256 a 52-set part's 25-32 -> 15-17 ms, alternating, with the batch 90-96 -> 81-98 ms;
+#: each time the sweeps stayed right (default_fit.py 240/240, test_defaults full size 53/53)
+SCAN_ROWS, PEAK_ROWS = 256, 128
 #: basins tried before escalating (the best and the best competitive other one), and further starts after
 FIRST, MORE = 2, 6
 #: space-filling starts at most after the :data:`MORE` candidates, while the data stay unexplained, and while

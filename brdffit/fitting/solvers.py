@@ -134,13 +134,15 @@ _MAPPED_LOCK = threading.Lock()
 
 
 def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
-    """A per-set compiled function mapped over the sets of a chunk (a batch), compiled and kept on disk.
+    """A per-set compiled function mapped over the sets of a chunk (a batch), compiled and kept on disk:
+    ``(live (B,), *args) -> outputs``, each with a leading axis B.
 
     ``lax.map`` (a loop over the sets inside one compiled call), not ``vmap``:
     vmapped, the iterative solve runs every set's lane until the slowest set
     converges and its small matrix products become batched ones; measured on
     64 cook_torrance sets of 2,560 x 3 values, the loop took half the time per
-    set of the vmap.
+    set of the vmap.  A set that is not ``live`` (the padding of a chunk to its
+    compiled size) is skipped: its outputs are zeros.
     """
     key = (name, spec, fn_args)
     fn = _MAPPED.get(key)
@@ -150,9 +152,18 @@ def mapped_fn(fn_of_spec, spec: Spec, name: str, *fn_args):
             if fn is None:
                 inner = fn_of_spec(spec, *fn_args)
                 fn = _MAPPED[key] = cached(f"mapped/{name}/{spec.key}/{fn_args}",
-                                           build=lambda: jax.jit(lambda *a: jax.lax.map(lambda z: inner.fn(*z), a)),
+                                           build=lambda: jax.jit(lambda live, *a: jax.lax.map(
+                                               lambda z: _unless_padding(inner.fn, *z), (live,) + a)),
                                            enabled=is_builtin(spec.model))
     return fn
+
+
+def _unless_padding(fn, live, *args):
+    """``fn(*args)``, or zeros of its outputs' shapes where the set is not ``live`` (a real branch in the
+    loop: a chunk's padding costs nothing)."""
+    shapes = jax.eval_shape(fn, *args)
+    return jax.lax.cond(live, lambda: fn(*args),
+                        lambda: jax.tree_util.tree_map(lambda sd: jnp.zeros(sd.shape, sd.dtype), shapes))
 
 
 def clear() -> None:
