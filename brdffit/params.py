@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -28,15 +29,15 @@ class Layout:
             names = ("value",) if self.n_channels == 1 else tuple(str(i) for i in range(self.n_channels))
             object.__setattr__(self, "channel_names", names)
 
-    @property
+    @functools.cached_property
     def sizes(self) -> tuple[int, ...]:
         return tuple(self.n_channels if s.per_channel else 1 for s in self.model.params)
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
         return sum(self.sizes)
 
-    @property
+    @functools.cached_property
     def labels(self) -> tuple[str, ...]:
         out = []
         for s in self.model.params:
@@ -46,28 +47,32 @@ class Layout:
                 out.append(s.name)
         return tuple(out)
 
-    def _expand(self, attr) -> np.ndarray:
-        return np.concatenate([np.full(n, getattr(s, attr), float) for s, n in zip(self.model.params, self.sizes)])
+    def _expand(self, attr, dtype=float) -> np.ndarray:
+        """One entry per flat entry of each parameter's ``attr``, read-only: the arrays are kept (computed once
+        per layout, where a fit asked for them dozens of times) and shared by every caller."""
+        out = np.concatenate([np.full(n, getattr(s, attr), dtype) for s, n in zip(self.model.params, self.sizes)])
+        out.setflags(write=False)
+        return out
 
-    @property
+    @functools.cached_property
     def lower(self) -> np.ndarray:
         return self._expand("lower")
 
-    @property
+    @functools.cached_property
     def upper(self) -> np.ndarray:
         return self._expand("upper")
 
-    @property
+    @functools.cached_property
     def default(self) -> np.ndarray:
         return self._expand("default")
 
-    @property
+    @functools.cached_property
     def log_scale(self) -> np.ndarray:
-        return np.concatenate([np.full(n, s.log_scale) for s, n in zip(self.model.params, self.sizes)])
+        return self._expand("log_scale", bool)
 
-    @property
+    @functools.cached_property
     def per_channel(self) -> np.ndarray:
-        return np.concatenate([np.full(n, s.per_channel) for s, n in zip(self.model.params, self.sizes)])
+        return self._expand("per_channel", bool)
 
     def unflatten(self, x) -> dict:
         """Vector -> parameter dict (works on JAX tracers; colour params keep shape (C,))."""

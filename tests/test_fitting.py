@@ -189,6 +189,13 @@ def test_batch_scan_rows_and_grid_are_each_sets_own():
             np.testing.assert_array_equal(stacked[k][i], v)
         own = S.scan_rows(d)
         assert own["y"].shape[0] == S.SCAN_ROWS
+        # the definition: the PEAK_ROWS brightest, then an even stride through the others (a mask and nonzero)
+        bright = np.where(d["m"] > 0, d["y"], -np.inf).max(axis=1)
+        peak = np.argpartition(-bright, S.PEAK_ROWS)[:S.PEAK_ROWS]
+        others = np.setdiff1d(np.arange(len(bright)), peak)
+        want = np.sort(np.concatenate([peak, others[np.linspace(0, len(others) - 1, S.SCAN_ROWS - S.PEAK_ROWS)
+                                                           .astype(int)]]))
+        np.testing.assert_array_equal(own["y"], d["y"][want])
         for k, v in own.items():
             np.testing.assert_array_equal(rows[k][i], v)
         c1, u1, i1 = S.grid_base(spec, own, 0)
@@ -216,6 +223,23 @@ def test_batch_threads_split_a_chunk_without_changing_results(monkeypatch):
         np.testing.assert_array_equal(a.x, b.x)
         np.testing.assert_array_equal(a.cov, b.cov)
         assert a.converged and b.converged and a.warnings == b.warnings
+
+
+def test_prepared_data_go_to_the_device_without_a_copy():
+    """prepare_stack's arrays start on 64-byte boundaries, where JAX's CPU client uses numpy's memory as it is
+    (numpy's own allocations are 16-byte aligned: every fit's data were copied to the device)."""
+    import jax
+
+    from brdffit.fitting.problem import ALIGN, bucket, prepare_data, prepare_stack
+
+    for n in (300, 700, 1500, 2500, 5000):
+        s = _synthetic("cook_torrance", {"kd": 0.2, "f0": 0.05, "roughness": 0.3}, n=n)
+        for d in (prepare_data(s, "wls"), prepare_stack([s, s, s], "wls", bucket(n))):
+            for k, v in d.items():
+                if k != "scale":
+                    assert v.ctypes.data % ALIGN == 0, (n, k)
+            if jax.default_backend() == "cpu":
+                assert jax.device_put(d["y"]).unsafe_buffer_pointer() == d["y"].ctypes.data, n
 
 
 def test_a_chunks_padding_is_skipped_and_shared_by_its_parts(monkeypatch):

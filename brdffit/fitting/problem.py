@@ -10,6 +10,7 @@ one of a few sizes (:func:`bucket`) so that a new file rarely recompiles.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -48,7 +49,7 @@ class Spec:
     n_channels: int
     loss: str = "wls"
 
-    @property
+    @functools.cached_property
     def layout(self) -> Layout:
         return Layout(self.model, self.n_channels)
 
@@ -129,7 +130,7 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
     b, c = len(sets), sets[0].n_channels
     # the arrays are views of one block: allocating and first touching eleven arrays measured 10.5-13 ms for 104
     # sets of 2,560 x 3, one block 6 ms
-    block = np.empty((7 + 3 * c, b, n_pad))
+    block = aligned_empty((7 + 3 * c, b, n_pad))
     names = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
     out = {k: block[i] for i, k in enumerate(names)}
     out.update({k: block[7 + j * c:7 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
@@ -158,6 +159,24 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
             for k in ("y", "w", "m"):
                 out[k][i, n:] = 0.0
     return out
+
+
+#: bytes of alignment at which JAX's CPU client takes a numpy array without copying it
+ALIGN = 64
+
+
+def aligned_empty(shape) -> np.ndarray:
+    """``np.empty(shape)`` (float64) starting on an :data:`ALIGN`-byte boundary.
+
+    JAX's CPU client then uses the array's memory as it is: putting one fit's data (10,000 x 3 samples, eleven
+    arrays) on the device measured 0.35-0.40 ms copied, 0.21 ms aligned (what is left is the per-array
+    overhead); a batch part's 17 MB is not copied at all.  (numpy's own allocations of this size are 16-byte
+    aligned.)  The arrays must not be written after they are put on the device: prepare_stack's are not.
+    """
+    n = int(np.prod(shape))
+    buf = np.empty(n + ALIGN // 8)
+    off = (-buf.ctypes.data % ALIGN) // 8
+    return buf[off:off + n].reshape(shape)
 
 
 def one_set(stacked: dict, i: int) -> dict:

@@ -105,15 +105,19 @@ def scan_rows(d: dict) -> dict:
         return d
     if not batched:
         y, m = y[None], m[None]
-    masked = np.where(m > 0, y, -np.inf)
-    bright = masked[..., 0].copy()  # (B, N): the brightest channel (a loop: numpy's max over a short last axis is slow)
-    for c in range(1, masked.shape[-1]):
-        np.maximum(bright, masked[..., c], out=bright)
-    peak = np.argpartition(-bright, PEAK_ROWS, axis=1)[:, :PEAK_ROWS]
-    rest = np.ones(bright.shape, bool)
-    np.put_along_axis(rest, peak, False, axis=1)
-    rest = np.nonzero(rest)[1].reshape(len(bright), n - PEAK_ROWS)
-    rest = rest[:, np.linspace(0, n - PEAK_ROWS - 1, SCAN_ROWS - PEAK_ROWS).astype(int)]
+    # (B, N): the brightest channel (a loop: numpy's max over a short last axis is slow)
+    bright = np.where(m[..., 0] > 0, y[..., 0], -np.inf)
+    for c in range(1, y.shape[-1]):
+        np.maximum(bright, np.where(m[..., c] > 0, y[..., c], -np.inf), out=bright)
+    b = len(bright)
+    peak = np.sort(np.argpartition(-bright, PEAK_ROWS, axis=1)[:, :PEAK_ROWS], axis=1)
+    # the stride's r-th row among the others is r plus the number of peak rows before it: with q_k = peak_k - k
+    # (the other rows before peak k), r + #(q <= r), one searchsorted over all sets (offset apart).  A mask of
+    # the others and its nonzero measured 3.6-3.8 ms for 52 sets of 2,560, this 1.5-1.6 ms with the rest
+    r = np.linspace(0, n - PEAK_ROWS - 1, SCAN_ROWS - PEAK_ROWS).astype(int)
+    off = np.arange(b)[:, None] * (n + 1)
+    before = np.searchsorted((peak - np.arange(PEAK_ROWS) + off).ravel(), (r + off).ravel(), side="right")
+    rest = r + before.reshape(b, -1) - np.arange(b)[:, None] * PEAK_ROWS
     rows = np.sort(np.concatenate([peak, rest], axis=1), axis=1)
     # np.take, not fancy indexing: on (N, C) arrays it measured 4x faster (0.53 against 2.26 ms for 104 sets)
     if not batched:
