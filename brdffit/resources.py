@@ -122,6 +122,8 @@ def render_bytes(width: int, height: int, panels: int = 1) -> int:
 MMAP_THRESHOLD = 32 << 20
 #: free memory at the top of the heap beyond this goes back to the system
 TRIM_THRESHOLD = 256 << 20
+
+
 @functools.cache
 def reuse_freed_memory() -> bool:
     """Let glibc keep freed blocks of up to :data:`MMAP_THRESHOLD` for reuse instead of returning them to the

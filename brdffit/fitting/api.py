@@ -28,7 +28,7 @@ from .solution import RESULTS, Solution
 from .solvers import METHODS, scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, initial_guess
 from .uncertainty import identifiability_warnings, stderr_and_corr
-from .varpro import can_project, split
+from .varpro import can_project, shared_basis
 
 OPTIMIZERS = {
     "auto": "variable projection where the model allows it, else lm",
@@ -75,7 +75,7 @@ def method_for(spec: Spec, optimizer: str) -> str:
     basis of its own, and LM over all parameters measured several times faster.
     """
     if optimizer == "auto":
-        return "varpro" if can_project(spec) and not split(spec).channel_theta else "lm"
+        return "varpro" if shared_basis(spec) else "lm"
     if optimizer == "varpro" and not can_project(spec):
         raise OptionError("optimizer", f"optimizer 'varpro' needs a model with affine colour parameters and loss "
                                        f"wls or cosine ('{spec.model.name}' with loss '{spec.loss}' has not)")

@@ -269,7 +269,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
                               starts, o.costs if len(o.costs) > 1 else (), batch=True, outcome=o,
                               errors=(sd[j], corr[j], (ev[j], vec[j]))) for j, (s, o) in enumerate(zip(group, outs))]
 
-        method = "varpro" if S._method(spec, None) == "varpro" else "lm"
+        method = S._method(spec, None)
         for begin in range(0, len(idx), size):
             part = idx[begin:begin + size]
             # padded to a full chunk (the same compiled shape every time); each thread a part of the sets from

@@ -50,7 +50,7 @@ from .problem import LINEAR_LOSSES, Spec
 from .solution import RESULTS
 from .solvers import scan_fn, solve_fn
 from .starts import design, diffuse_floor, from_unit, to_unit
-from .varpro import can_project, split
+from .varpro import can_project, shared_basis, split
 
 #: points per axis of the grid over 1, 2 and 3 shape parameters; beyond, a Halton design of HALTON points
 GRID = {1: 48, 2: 16, 3: 8}
@@ -391,7 +391,7 @@ def candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int,
 
 
 def _method(spec: Spec, method: str | None) -> str:
-    return method or ("varpro" if can_project(spec) and not split(spec).channel_theta else "lm")
+    return method or ("varpro" if shared_basis(spec) else "lm")
 
 
 def _solve(spec: Spec, starts: np.ndarray, d: dict, max_steps: int, method: str | None = None):

@@ -121,7 +121,7 @@ def scan_fn(spec: Spec):
         return 0.5 * jnp.sum(r * r, axis=0)
 
     def build():
-        if project and not sp.channel_theta and idx.size:  # the Gram form: several times faster
+        if varpro.shared_basis(spec) and idx.size:  # the Gram form: several times faster
             return jax.jit(lambda xs, d: varpro.scan_costs(spec, xs[:, idx], d))
         return jax.jit(jax.vmap(one, in_axes=(0, None)))
 

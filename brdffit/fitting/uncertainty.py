@@ -78,8 +78,7 @@ def summary(spec: Spec, x, d, has_sigma):
 def _projectable(spec: Spec) -> bool:
     """Whether the model is affine in its projected parameters with one basis for all channels and something
     else to iterate on (:mod:`.varpro`): its normal matrix then comes from :func:`_projected_normal`."""
-    sp = varpro.split(spec)
-    return varpro.can_project(spec) and not sp.channel_theta and bool(sp.theta_idx)
+    return varpro.shared_basis(spec) and bool(varpro.split(spec).theta_idx)
 
 
 def _projected_normal(spec: Spec, x, d):

@@ -60,6 +60,12 @@ def can_project(spec: Spec) -> bool:
     return spec.loss in LINEAR_LOSSES and 0 < k and 3**k <= MAX_PATTERNS
 
 
+def shared_basis(spec: Spec) -> bool:
+    """Whether the projection applies with one basis for every channel (no iterated parameter per channel):
+    the case of the varpro solve, the scan's Gram form and the summary from the basis."""
+    return can_project(spec) and not split(spec).channel_theta
+
+
 def colour_bounds(spec: Spec) -> tuple[np.ndarray, np.ndarray]:
     names = split(spec).affine
     return (np.array([spec.model.spec(n).lower for n in names]), np.array([spec.model.spec(n).upper for n in names]))
