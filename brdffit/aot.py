@@ -164,6 +164,12 @@ def building():
 
 
 @functools.lru_cache(maxsize=1)
+def exporting() -> bool:
+    """Whether this process is building the exported modules (:func:`building`): every function a fit may call
+    is prepared then, not only those its first start needs."""
+    return _BUILT is not None
+
+
 def export_key() -> str:
     """What an exported module depends on: :func:`_key` alone (no device: StableHLO is portable)."""
     return _key()
@@ -227,6 +233,7 @@ class cached:
         self._calls: dict = {}
         self._lite: dict = {}  # brdffit.xrt executables by their signature (None: not on disk)
         self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
+        self._prepared: set = set()  # keys of prepare_once
 
     @property
     def fn(self):
@@ -312,6 +319,14 @@ class cached:
         """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
         calls) skips the signature lookup of each call (measured 65 us a call)."""
         return self._jax_call(args)
+
+    def prepare_once(self, key, *args) -> None:
+        """:meth:`prepare` unless already asked for ``key`` (the caller's hashable name for the arguments'
+        shapes): the signature of a fit's data, every warm fit, measured 0.1 ms of 4.8.  A build
+        (:func:`building`) prepares every time: each build reports each module."""
+        if key not in self._prepared or _BUILT is not None:
+            self._prepared.add(key)
+            self.prepare(*args)
 
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""

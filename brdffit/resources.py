@@ -13,8 +13,10 @@ the machine has available now, or with the limit the user gives
 from __future__ import annotations
 
 import functools
+import math
 import os
 import re
+import time
 
 from .errors import OptionError, ResourceError
 
@@ -50,8 +52,22 @@ def parse_size(text) -> int:
     return int(value)
 
 
+#: seconds a reading of :func:`available` is used again: a loop of small fits read /proc and the cgroup's files
+#: for every one of them (measured 0.14 ms of a 4.8 ms warm fit)
+FRESH = 0.5
+_READ: list = [-math.inf, 0]
+
+
 def available() -> int:
-    """Memory this process may use now: MemAvailable, or the cgroup's limit less its use where lower."""
+    """Memory this process may use now (as read at most :data:`FRESH` seconds ago): MemAvailable, or the
+    cgroup's limit less its use where lower."""
+    now = time.monotonic()
+    if now - _READ[0] >= FRESH:
+        _READ[:] = [now, _read_available()]
+    return _READ[1]
+
+
+def _read_available() -> int:
     avail = None
     try:
         with open("/proc/meminfo") as f:

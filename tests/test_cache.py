@@ -46,7 +46,7 @@ def test_second_process_compiles_nothing_and_corrupt_entries_are_replaced(tmp_pa
     cache = tmp_path / "cache"
     out, err, code = _fit(sample_file, tmp_path / "a.json", cache)
     assert code == 0, err
-    assert _compiles(err) >= 3  # scan, solve, summary
+    assert _compiles(err) >= 3  # scan, solve, summary (a process without JAX: search.profile_path)
     entries = sorted(_build_folder(cache).iterdir())
     assert len(entries) >= 3
     _, err2, code = _fit(sample_file, tmp_path / "b.json", cache)
@@ -123,8 +123,10 @@ def test_first_run_compiles_the_exported_modules_without_tracing(tmp_path, sampl
     exports = tmp_path / "exported"
     monkeypatch.setattr(aot, "EXPORTS", str(exports))
     done = prebuild.build(models=["cook_torrance"], channels=(3,))
-    assert sorted(how for _, how in done) == ["exported"] * 3, done  # scan, solve, summary
-    assert [how for _, how in prebuild.build(models=["cook_torrance"], channels=(3,))] == ["current"] * 3
+    # the profile's one call (search.search_profile), and for a search that goes on: scan, solve, summary
+    assert sorted(name.split("/")[0] for name, _ in done) == ["profile", "scan", "solve", "summary"], done
+    assert sorted(how for _, how in done) == ["exported"] * 4, done
+    assert [how for _, how in prebuild.build(models=["cook_torrance"], channels=(3,))] == ["current"] * 4
     monkeypatch.setenv("BRDFFIT_EXPORTS", str(exports))
     out, err, code = _fit(sample_file, tmp_path / "a.json", tmp_path / "cache-a")
     assert code == 0, err

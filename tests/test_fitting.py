@@ -419,3 +419,79 @@ def test_single_channel_models_with_a_surrogate_fit(model):
     assert r.converged, r.message
     shape = [k for k, v in truth.items() if np.ndim(v) == 0]
     assert shape and all(r.params[k] == pytest.approx(float(truth[k]), rel=0.05) for k in shape), (truth, r.params)
+
+
+def _calls_of_compiled(monkeypatch):
+    """The names of the compiled functions (brdffit.aot.cached) called, in order."""
+    from brdffit import aot
+
+    names, real = [], aot.cached.__call__
+
+    def spy(self, *args):
+        names.append(self.name.split("/")[0])
+        return real(self, *args)
+
+    monkeypatch.setattr(aot.cached, "__call__", spy)
+    return names
+
+
+@pytest.mark.parametrize("sigma", [True, False])
+def test_a_one_parameter_profile_is_fitted_in_one_compiled_call_as_the_search_would(monkeypatch, sigma):
+    """cook_torrance's default fit (one shape parameter, colours projected): the scan, the solve from its best
+    point and the summary are one compiled call (search.search_profile; it was three, with the host's rows,
+    grid and ranking between them), and its result is the general search's.  Without sigmas a second basin
+    is always considered: the ranking is then made on the host, as the general search makes it."""
+    import dataclasses
+
+    from brdffit.fitting import api, search as S
+    from brdffit.fitting.problem import Spec, prepare_data
+    from brdffit.fitting.solvers import summary_fn
+
+    s = _synthetic("cook_torrance", {"kd": [0.3, 0.2, 0.1], "f0": [0.04, 0.05, 0.06], "roughness": 0.25},
+                   n=2000, noise=0.01, seed=3)
+    if not sigma:
+        s = dataclasses.replace(s, sigma=None)
+    fitting.fit(s, "cook_torrance")  # compiled, or loaded
+    names = _calls_of_compiled(monkeypatch)
+    ranked = []
+    real_grid = S.grid_base
+    monkeypatch.setattr(S, "grid_base", lambda *a: (ranked.append(1), real_grid(*a))[1])
+    r = fitting.fit(s, "cook_torrance")
+    assert names == ["profile"] and bool(ranked) == (not sigma), (names, ranked)
+    monkeypatch.undo()
+    spec = Spec(brdffit.get_model("cook_torrance"), 3, "wls")
+    assert S.profile_path(spec, "varpro") and not S.profile_path(spec, "lm") and not S.profile_path(spec, None, 1)
+    d_host = prepare_data(s, "wls")
+    d = api.to_device(d_host)
+    general = S.search(spec, s, d_host, d, 0, 200, None, "varpro")
+    summ = summary_fn(spec)(np.asarray(general.x), d, np.asarray(sigma))
+    np.testing.assert_allclose(r.x, general.x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.nan_to_num(r.cov), np.nan_to_num(np.asarray(summ["cov"])), rtol=1e-7, atol=1e-15)
+    assert r.iterations == general.steps and r.start_costs == (general.costs if len(general.costs) > 1 else ())
+    assert r.converged
+
+
+def test_the_parabola_refine_is_one_code_on_the_host_and_in_a_compiled_call():
+    """starts.refine runs on numpy (a batch's ranking) and on jax.numpy (the profile's compiled call): the same
+    starts to rounding, for grid points in the middle, at an edge and in a flat region."""
+    from brdffit.fitting import search as S
+    from brdffit.fitting.problem import Spec
+    from brdffit.fitting.starts import refine
+
+    spec = Spec(brdffit.get_model("cook_torrance"), 3, "wls")
+    cands = np.array(S._profile_cands(spec, 0))
+    values, unit, idx = S._grid_points(spec, 0)
+    k = len(unit)
+    total = (np.arange(k) - 20.3) ** 2 + 1.0
+    total[40:] = 5.0  # flat: no curvature, not moved
+    points = np.zeros((1, k), bool)
+    points[0, [0, 20, 21, 44, k - 1]] = True
+    host = refine(spec, cands[None], unit, total[None], idx, points, S.GRID[1])
+    dev = np.asarray(jax.jit(lambda c, t, p: refine(spec, c, unit, t, idx, p, S.GRID[1], jnp))(
+        cands[None], total[None], points))
+    np.testing.assert_allclose(dev, host, rtol=1e-14, atol=0)
+    moved = np.flatnonzero(np.any(host[0] != cands, axis=1))
+    assert set(moved) == {20, 21}, moved  # not at an edge (0, k - 1) or where flat (44)
+    u = S.to_unit(spec.layout, host[0, [20, 21]])[:, idx[0]]
+    # 20 to the parabola's vertex (0.3 of a cell), 21 half a cell at most
+    np.testing.assert_allclose(u, [(20.3 + 0.5) / k, 21.0 / k], rtol=1e-9)

@@ -22,7 +22,7 @@ from ..results import FitResult
 from ..samples import SampleSet
 from . import backends
 from .problem import LINEAR_LOSSES, Spec, bucket, check_enough_samples, check_loss, prepare_data
-from .search import FIRST, Outcome, search
+from .search import FIRST, Outcome, profile_path, search, search_profile
 from .search import prepare as prepare_search
 from .solution import RESULTS, Solution
 from .solvers import METHODS, scan_fn, solve_fn, summary_fn
@@ -178,17 +178,23 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     method = method_for(spec, optimizer)
     t0 = time.perf_counter()
     d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
-    # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a call
-    # for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
-    d = to_device(d_host)
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
     has_sigma = np.asarray(samples.sigma is not None)
     searched = x0 is None and search_mode == "auto" and method in METHODS
+    profile = searched and profile_path(spec, method, 0 if extra is None else len(extra))
+    # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a call
+    # for 10,000 x 3 samples, three calls a fit; a profile's one call too: its warm fit 4.9-5.5 against 4.6-4.8
+    # ms put first); the search's host decisions read d_host
+    d = to_device(d_host)
     if searched:
-        prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps)
-    # the summary, needed last, is queued after the search's functions (first runs 0.1-0.3 s shorter)
-    summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
-    if searched:
+        prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps, profile)
+    summ = None
+    if not profile:  # the summary, needed last, is queued after the search's functions (first runs 0.1-0.3 s
+        # shorter); a profile's is in its one compiled call
+        summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
+    if profile:
+        out, summ = search_profile(spec, samples, d_host, d, has_sigma, seed, max_steps)
+    elif searched:
         out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
     else:
         if x0 is None and search_mode == "auto":  # a backend: from the search's best candidate
@@ -197,7 +203,8 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
             first = _start(spec, samples, d_host, x0, seed)
         x_starts = first[None] if extra is None else np.concatenate([first[None], extra])
         out = _solve_starts(spec, method, x_starts, d, max_steps)
-    summ = summary_fn(spec)(np.asarray(out.x, float), d, has_sigma)
+    if summ is None:
+        summ = summary_fn(spec)(np.asarray(out.x, float), d, has_sigma)
     seconds = time.perf_counter() - t0
     return result_of(spec, samples, out.x, summ, out.steps, out.result, method, seconds, starts,
                      out.costs if len(out.costs) > 1 else (), outcome=out)

@@ -45,11 +45,12 @@ import math
 
 import numpy as np
 
+from .. import aot, xrt
 from ..samples import SampleSet
 from .problem import LINEAR_LOSSES, Spec
 from .solution import RESULTS
-from .solvers import scan_fn, solve_fn
-from .starts import design, diffuse_floor, from_unit, to_unit
+from .solvers import profile_fn, scan_fn, solve_fn
+from .starts import design, diffuse_floor, from_unit, refine, to_unit
 from .varpro import can_project, shared_basis, split
 
 #: points per axis of the grid over 1, 2 and 3 shape parameters; beyond, a Halton design of HALTON points
@@ -91,18 +92,14 @@ class Outcome:
     escalated: bool  #: whether the first starts were not conclusive
 
 
-def scan_rows(d: dict) -> dict:
-    """At most SCAN_ROWS rows of the (host) data: the brightest ones and a stride through the rest.
-
-    The shape is fixed (SCAN_ROWS) whenever the data have more rows, so that the scan compiles once.  Data
-    stacked along a leading axis (a batch's chunk: ``y`` of shape (B, N, C)) give every set its own rows, the
-    same as one call per set would.
-    """
+def scan_index(d: dict) -> np.ndarray | None:
+    """The rows :func:`scan_rows` takes, sorted: (SCAN_ROWS,), or (B, SCAN_ROWS) for data stacked along a
+    leading axis (a batch's chunk); None where the data have no more rows than that (the scan sees them all)."""
     y, m = np.asarray(d["y"]), np.asarray(d["m"])
     batched = y.ndim == 3
     n = y.shape[-2]
     if n <= SCAN_ROWS:
-        return d
+        return None
     if not batched:
         y, m = y[None], m[None]
     # (B, N): the brightest channel (a loop: numpy's max over a short last axis is slow)
@@ -119,9 +116,23 @@ def scan_rows(d: dict) -> dict:
     before = np.searchsorted((peak - np.arange(PEAK_ROWS) + off).ravel(), (r + off).ravel(), side="right")
     rest = r + before.reshape(b, -1) - np.arange(b)[:, None] * PEAK_ROWS
     rows = np.sort(np.concatenate([peak, rest], axis=1), axis=1)
+    return rows if batched else rows[0]
+
+
+def scan_rows(d: dict) -> dict:
+    """At most SCAN_ROWS rows of the (host) data: the brightest ones and a stride through the rest.
+
+    The shape is fixed (SCAN_ROWS) whenever the data have more rows, so that the scan compiles once.  Data
+    stacked along a leading axis (a batch's chunk: ``y`` of shape (B, N, C)) give every set its own rows, the
+    same as one call per set would.
+    """
+    rows = scan_index(d)
+    if rows is None:
+        return d
     # np.take, not fancy indexing: on (N, C) arrays it measured 4x faster (0.53 against 2.26 ms for 104 sets)
-    if not batched:
-        return {k: (np.take(v, rows[0], axis=0) if np.ndim(v) else v) for k, v in d.items()}
+    if rows.ndim == 1:
+        return {k: (np.take(v, rows, axis=0) if np.ndim(v) else v) for k, v in d.items()}
+    n = np.shape(d["y"])[-2]
     flat = (rows + n * np.arange(len(rows))[:, None]).ravel()  # one gather per array, over the sets' rows
 
     def take(v):
@@ -209,13 +220,22 @@ def _grid_size(spec: Spec) -> int:
     return 1 if n == 0 else (GRID[n] ** n if n in GRID else HALTON)
 
 
-def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = None, max_steps: int = 200) -> None:
+def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = None, max_steps: int = 200,
+            profile: bool | None = None) -> None:
     """Start compiling (or loading) every executable the search of ``spec`` will call, in the background.
 
     A first fit then compiles its three to five functions two at a time instead of one after another.
     """
     p = spec.layout.size
     rows = _row_shapes(d_host)
+    if profile_path(spec, method, n_extra) if profile is None else profile:
+        # one compiled call (search_profile); the single start's solve, for a search that goes on, is exported
+        # at install but not compiled before a fit needs it
+        n = np.shape(d_host["y"])[0]
+        profile_fn(spec, max_steps).prepare_once(n, _profile_cands(spec, 0), d_host, np.zeros(min(n, SCAN_ROWS), int),
+                                                 np.asarray(False))
+        if not aot.exporting():
+            return
     if spec.model.surrogate is not None:
         prepare(surrogate_spec(spec), d_host, max_steps=max_steps)
         n_cand = scan_width(spec)  # the starts mapped from the surrogate, and restart()'s scan, padded alike
@@ -234,6 +254,24 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
         scan_fn(spec).prepare(np.zeros((n_cand, p)), rows)
 
 
+@functools.lru_cache(maxsize=None)
+def _grid_points(spec: Spec, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid over the shape parameters: their values (K, D) at the flat indices ``idx`` (D,), and their
+    unit coordinates (K, D); the same for every data set (read-only, computed once)."""
+    layout = spec.layout
+    idx = np.array([i for i in split(spec).theta_idx] if can_project(spec) else
+                   [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
+    if idx.size == 0:
+        return np.zeros((1, 0)), np.zeros((1, 0)), idx
+    u = _grid(len(idx), seed)
+    unit = np.zeros((len(u), layout.size))
+    unit[:, idx] = u
+    values = from_unit(layout, unit)[:, idx]  # elementwise: the other entries do not matter
+    for a in (values, u, idx):
+        a.flags.writeable = False
+    return values, u, idx
+
+
 def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The grid's candidates (before the scan) and their unit coordinates over the shape parameters.
 
@@ -244,44 +282,12 @@ def grid_base(spec: Spec, rows: dict, seed: int) -> tuple[np.ndarray, np.ndarray
     stacked = np.ndim(rows["y"]) == 3
     x = diffuse_floor(spec, rows, layout.default)
     x = x if stacked else x[None]  # (B, P)
-    sp = split(spec)
-    idx = np.array([i for i in sp.theta_idx] if can_project(spec) else
-                   [i for i, pc in enumerate(layout.per_channel) if not pc], dtype=int)
+    values, unit, idx = _grid_points(spec, seed)
     if idx.size == 0:
-        return (x[:, None] if stacked else x[:1]), np.zeros((1, 0)), idx
-    u = _grid(len(idx), seed)
-    unit = np.tile(to_unit(layout, x[0]), (len(u), 1))
-    unit[:, idx] = u
-    cands = np.repeat(x[:, None], len(u), axis=1)
-    cands[:, :, idx] = from_unit(layout, unit)[:, idx]
-    return (cands if stacked else cands[0]), unit[:, idx], idx
-
-
-def _refine(spec: Spec, cands: np.ndarray, unit: np.ndarray, total: np.ndarray, idx: np.ndarray,
-            points: np.ndarray) -> np.ndarray:
-    """Move the grid ``points`` (a mask, (B, K)) to the vertex of the parabola through each one and its two
-    neighbours, axis by axis (at most half a cell): a start that close to the minimum saves the solver a step
-    or two.  ``cands`` (B, K, P) and ``total`` (B, K): every set of a chunk at once."""
-    dims = unit.shape[1]
-    n = GRID[dims]
-    grid = total.reshape((len(total),) + (n,) * dims)
-    layout = spec.layout
-    u = to_unit(layout, cands)
-    for ax in range(dims):
-        a = ax + 1
-        pad = [(0, 0)] * (dims + 1)
-        pad[a] = (1, 1)
-        g = np.pad(grid, pad, constant_values=np.inf)  # no neighbour beyond an edge: not refined there
-        fm = np.take(g, np.arange(0, n), axis=a)
-        fp = np.take(g, np.arange(2, n + 2), axis=a)
-        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            curv = fm - 2.0 * grid + fp
-            ok = np.isfinite(curv) & (curv > 0)
-            step = np.where(ok, np.clip(0.5 * (fm - fp) / np.where(ok, curv, 1.0), -0.5, 0.5) / n, 0.0)
-        u[..., idx[ax]] += np.where(points, step.reshape(len(total), -1), 0.0)
-    out = cands.copy()
-    out[..., idx] = np.where(points[..., None], from_unit(layout, u)[..., idx], cands[..., idx])
-    return out
+        return (x[:, None] if stacked else x[:1]), unit, idx
+    cands = np.repeat(x[:, None], len(unit), axis=1)
+    cands[:, :, idx] = values
+    return (cands if stacked else cands[0]), unit, idx
 
 
 def rank_grids(cands: np.ndarray, unit: np.ndarray, totals: np.ndarray, spec: Spec | None = None,
@@ -295,7 +301,7 @@ def rank_grids(cands: np.ndarray, unit: np.ndarray, totals: np.ndarray, spec: Sp
     if spec is not None and dims in GRID:
         best = np.zeros(totals.shape, bool)
         np.put_along_axis(best, order[:, :1], True, axis=1)
-        cands = _refine(spec, cands, unit, totals, idx, minima | best)
+        cands = refine(spec, cands, unit, totals, idx, minima | best, GRID[dims])
     return [(c[o], unit[o], m[o]) for c, o, m in zip(cands, order, minima)]
 
 
@@ -421,17 +427,26 @@ def _testable(spec: Spec, samples: SampleSet) -> bool:
     return samples.sigma is not None and spec.loss in LINEAR_LOSSES
 
 
-def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CHI2_SIGMAS) -> bool:
-    """Whether the data's sigmas say the cost is too high to be noise: the chi-square more than ``sigmas`` of
-    its standard deviations above its degrees of freedom."""
-    if not _testable(spec, samples) or not math.isfinite(cost):
-        return False
-    chi2 = 2.0 * cost
+def _noise(spec: Spec, samples: SampleSet) -> tuple[float, int] | None:
+    """The chi-square per unit of cost and its degrees of freedom, where the data's sigmas can test the cost
+    (:func:`_testable`), else None: the data's part of :func:`_unexplained`, taken once per search."""
+    if not _testable(spec, samples):
+        return None
+    per_cost = 2.0
     if samples.weights is not None:  # solid-angle weights scale the residuals: undo their mean
         w = np.broadcast_to(samples.weights[:, None], samples.mask.shape)[samples.mask]
-        chi2 /= max(float(np.mean(w)), 1e-300)
-    dof = max(int(samples.mask.sum()) - spec.layout.size, 1)
-    return chi2 > dof + sigmas * math.sqrt(2.0 * dof)
+        per_cost /= max(float(np.mean(w)), 1e-300)
+    return per_cost, max(int(samples.mask.sum()) - spec.layout.size, 1)
+
+
+def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CHI2_SIGMAS, noise=False) -> bool:
+    """Whether the data's sigmas say the cost is too high to be noise: the chi-square more than ``sigmas`` of
+    its standard deviations above its degrees of freedom.  ``noise``: :func:`_noise` where the caller has it."""
+    noise = _noise(spec, samples) if noise is False else noise
+    if noise is None or not math.isfinite(cost):
+        return False
+    per_cost, dof = noise
+    return per_cost * cost > dof + sigmas * math.sqrt(2.0 * dof)
 
 
 def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=None) -> tuple[np.ndarray, list]:
@@ -442,11 +457,11 @@ def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=
     return starts, [0]
 
 
-def _worth_a_second(spec: Spec, samples: SampleSet, cost: float) -> bool:
+def _worth_a_second(spec: Spec, samples: SampleSet, cost: float, noise=False) -> bool:
     """Whether the scan's second basin deserves a start: always without sigmas (nothing else can tell a
     false minimum), with sigmas when the chi-square is more than one standard deviation above its degrees
     of freedom (16% of right fits; a false minimum's excess is far larger)."""
-    return not _testable(spec, samples) or _unexplained(spec, samples, cost, sigmas=1.0)
+    return not _testable(spec, samples) or _unexplained(spec, samples, cost, sigmas=1.0, noise=noise)
 
 
 def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit, minima, first, xs, costs, steps, results,
@@ -459,9 +474,18 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
     is not explained by the noise (3 standard deviations), or the second start won, or the best start stalled
     (no convergence test passed), or nothing is finite, up
     to :data:`MORE` distinct candidates and space-filling starts, stopping as soon as the best cost has been
-    reached by two starts, converged, and explains the data: an adaptive multi-start.
+    reached by two starts, converged, and explains the data: an adaptive multi-start.  ``cands`` may be a
+    function returning (cands, unit, minima) (:func:`search_profile`: the scan's ranking, made on the host only
+    where a second start is considered).
     """
     xs, costs, steps, results = list(xs), list(costs), list(steps), list(results)
+    ranked: list = []
+    noise = _noise(spec, samples)
+
+    def ranking():  # cands may be a function giving (cands, unit, minima): called only where they are needed
+        if not ranked:
+            ranked.append(cands() if callable(cands) else (cands, unit, minima))
+        return ranked[0]
 
     def run(x0):
         x2, c2, s2, r2 = _solve(spec, x0[None], d, max_steps, method)
@@ -482,13 +506,15 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         if not costs[-1] < before * (1.0 - SAME):
             break
     tried = list(first)
-    second = [i for i in _distinct(np.concatenate([[0], np.flatnonzero(minima)]), unit, FIRST) if i not in tried]
     second_won = False
-    if second and _worth_a_second(spec, samples, min(costs)):
-        before = min(costs)
-        run(cands[second[0]])
-        tried.append(second[0])
-        second_won = costs[-1] < before * (1.0 - SAME)
+    if _worth_a_second(spec, samples, min(costs), noise):
+        cands, unit, minima = ranking()
+        second = [i for i in _distinct(np.concatenate([[0], np.flatnonzero(minima)]), unit, FIRST) if i not in tried]
+        if second:
+            before = min(costs)
+            run(cands[second[0]])
+            tried.append(second[0])
+            second_won = costs[-1] < before * (1.0 - SAME)
 
     def escalate(pool, n_more: int) -> None:
         """Solve ``pool`` in order: its first ``n_more`` always, the rest (space-filling starts) only while the
@@ -497,7 +523,7 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         for j, x0 in enumerate(pool):  # every cost is finite or inf (_solve): min() is the best
             b = min(costs)
             if j >= n_more and np.isfinite(b) and settled() and \
-                    (not _unexplained(spec, samples, b) or stale >= PATIENCE):
+                    (not _unexplained(spec, samples, b, noise=noise) or stale >= PATIENCE):
                 # the space-filling starts are for data still unexplained (or nothing finite or settled), and
                 # stop after PATIENCE in a row found nothing lower: a model that cannot fit the data (real data
                 # and a model that differs) is not searched on for a false minimum that is not there
@@ -507,13 +533,14 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
             c = np.asarray(costs)
             b = float(c.min())
             if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
-                    not _unexplained(spec, samples, b) and settled():
+                    not _unexplained(spec, samples, b, noise=noise) and settled():
                 return  # the best cost found twice, and the data explained: enough
 
     best = float(min(costs))
     escalated = False
-    if _unexplained(spec, samples, best) or second_won or not np.isfinite(best) or not settled():
+    if _unexplained(spec, samples, best, noise=noise) or second_won or not np.isfinite(best) or not settled():
         escalated = True
+        cands, unit, minima = ranking()
         if exact_profile(spec):
             # the scan saw every basin a cell wide: each of its other competitive local minima gets a start,
             # and space-filling starts only where nothing finite or settled came of them
@@ -534,6 +561,57 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
     return Outcome(xs[best], float(costs[best]), int(steps.sum()),
                    int(results[best]) if np.isfinite(costs[best]) else int(RESULTS.NONFINITE),
                    tuple(float(c) for c in costs), found, escalated)
+
+
+def profile_path(spec: Spec, method: str | None, n_extra: int = 0) -> bool:
+    """Whether a default fit runs :func:`search_profile`: an exact profile (:func:`exact_profile`) solved by
+    variable projection from the scan's best point alone (no starts of the user's), in a process with JAX.
+
+    A one-shot process on :mod:`brdffit.xrt` (JAX not imported) is dominated by loading its executables, not by
+    the host's work between calls: it loads the search's three smaller ones side by side instead (measured, a
+    second ``brdffit fit`` of red_plastic: 0.36-0.43 s against 0.43-0.50 s with the one call; the first, cache
+    empty, 2.0-2.6 against 2.4-2.8 s)."""
+    return exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra and not xrt.wanted()
+
+
+@functools.lru_cache(maxsize=None)
+def _profile_cands(spec: Spec, seed: int) -> np.ndarray:
+    """The grid's candidates (K, P) of :func:`search_profile`: its shape values, the rest at the defaults
+    (the projected colours are solved, not read)."""
+    values, unit, idx = _grid_points(spec, seed)
+    cands = np.repeat(spec.layout.default[None], len(unit), axis=0)
+    cands[:, idx] = values
+    cands.flags.writeable = False
+    return cands
+
+
+def search_profile(spec: Spec, samples: SampleSet, d_host: dict, d: dict, has_sigma, seed: int = 0,
+                   max_steps: int = 200) -> tuple[Outcome, dict | None]:
+    """:func:`search` of a :func:`profile_path` problem, its first start from one compiled call
+    (:func:`~.solvers.profile_fn`: the scan on the device's own rows, the best grid point moved to its
+    parabola's vertex, the solve from it and the summary at its solution), then :func:`conclude` as usual.
+
+    Returns the outcome and the summary at its solution, or None where a further start won (the caller then
+    takes the summary at that one).  Measured on cook_torrance, 10,000 x 3 (``benchmarks/fit_speed.py``): the
+    search's host work between its three compiled calls (the rows and their copy, the grid, the ranking) was
+    a third of a warm fit.
+    """
+    rows = scan_index(d_host)
+    if rows is None:
+        rows = np.arange(np.shape(d_host["y"])[0])
+    costs, x, cost, steps, result, summ = profile_fn(spec, max_steps)(_profile_cands(spec, seed), d, rows,
+                                                                        has_sigma)
+    costs, x = np.asarray(costs), np.asarray(x)
+    cost = float(cost)
+    cost = cost if math.isfinite(cost) else math.inf
+
+    def ranking():
+        cands, unit, idx = grid_base(spec, scan_rows(d_host), seed)
+        return rank_grid(cands, unit, costs.sum(axis=1), spec, idx)
+
+    out = conclude(spec, samples, d_host, d, ranking, None, None, [0], [x], [cost], [int(steps)], [int(result)],
+                   seed, max_steps, "varpro")
+    return out, (summ if len(out.costs) == 1 else None)
 
 
 def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0, max_steps: int = 200,

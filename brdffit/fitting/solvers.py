@@ -10,6 +10,8 @@
     identifiability in one call, so the (M, P) Jacobian never leaves the compiled code.
 ``scan_fn``
     (candidates (K, P), data) -> costs (K, C) per channel, for the search's candidates.
+``profile_fn``
+    the three in one call, for the default fit of a one-parameter profile.
 
 Built-in models are kept on disk as exported modules (:mod:`brdffit.aot`).
 """
@@ -28,6 +30,7 @@ from . import varpro
 from .lm import levenberg_marquardt
 from .problem import Spec, jacobian_groups, residuals, residuals_from_prediction
 from .solution import RESULTS, Solution
+from .starts import refine
 from .uncertainty import summary
 
 METHODS = ("varpro", "lm")
@@ -129,6 +132,35 @@ def scan_fn(spec: Spec):
     return cached(f"scan/{spec.key}/{project}", build=build, enabled=is_builtin(spec.model), poly=(1,))
 
 
+@functools.lru_cache(maxsize=None)
+def profile_fn(spec: Spec, max_steps: int):
+    """The first start of a default fit of a one-parameter profile (:func:`~.search.search_profile`) in one
+    compiled call: (grid candidates (K, P), data, scan rows (R,), has_sigma) -> (scan costs (K, C), x, cost,
+    steps, result, summary).
+
+    The scan's rows are taken from the data on the device, the best grid point is moved to the vertex of its
+    parabola (:func:`~.starts.refine`, the host's own code on jax.numpy), the projected solve runs from it
+    (as :func:`solve_fn`'s) and the summary is taken at its solution (:func:`summary_fn`'s).
+    """
+    idx = np.array(varpro.split(spec).theta_idx, dtype=int)
+    solve = _varpro_solve(spec, max_steps)
+
+    def profile(cands, d, rows, has_sigma):
+        sub = {k: (jnp.take(v, rows, axis=0) if jnp.ndim(v) else v) for k, v in d.items()}
+        costs = varpro.scan_costs(spec, cands[:, idx], sub)
+        costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
+        total = jnp.sum(costs, axis=1)
+        best = jnp.argmin(total)  # the first of equal costs, as the host's stable sort
+        points = (jnp.arange(total.shape[0]) == best)[None]
+        n = round(total.shape[0] ** (1.0 / idx.size))  # a regular grid's points per axis
+        start = refine(spec, cands[None], np.zeros((1, idx.size)), total[None], idx, points, n, jnp)[0, best]
+        sol = solve(start, d)
+        return costs, sol.x, sol.cost, sol.steps, sol.result, summary(spec, sol.x, d, has_sigma)
+
+    return cached(f"profile/{spec.key}/{max_steps}", build=lambda: jax.jit(profile), enabled=is_builtin(spec.model),
+                  poly=(1, 2))
+
+
 _MAPPED: dict = {}
 _MAPPED_LOCK = threading.Lock()
 
@@ -168,7 +200,7 @@ def _unless_padding(fn, live, *args):
 
 def clear() -> None:
     """Forget every compiled function of this module (and JAX's caches): bounds the memory of a long process."""
-    for fn in (solve_fn, summary_fn, scan_fn):
+    for fn in (solve_fn, summary_fn, scan_fn, profile_fn):
         fn.cache_clear()
     _MAPPED.clear()
     jax.clear_caches()

@@ -1,7 +1,8 @@
 """Where solves start: the unit box, a space-filling design, and the data-driven guess.
 
-Nothing here is compiled: the candidates are made with numpy and scored by
-one compiled call (:func:`brdffit.fitting.solvers.scan_fn`).
+The candidates are made with numpy and scored by one compiled call
+(:func:`brdffit.fitting.solvers.scan_fn`); the unit box maps also run inside
+the compiled default fit of a one-parameter profile (``xp``).
 """
 
 from __future__ import annotations
@@ -18,19 +19,20 @@ from .problem import Spec
 from .varpro import can_project, split
 
 
-def to_unit(layout: Layout, x):
-    """Map parameters to [0, 1] (log scale for log-scale parameters)."""
+def to_unit(layout: Layout, x, xp=np):
+    """Map parameters to [0, 1] (log scale for log-scale parameters); ``xp``: numpy, or jax.numpy inside a
+    compiled call."""
     lo, hi, lg = layout.lower, layout.upper, layout.log_scale
     llo = np.log(np.maximum(lo, hi * 1e-8))
-    return np.where(lg, (np.log(np.maximum(x, np.exp(llo))) - llo) / (np.log(hi) - llo), (x - lo) / (hi - lo))
+    return xp.where(lg, (xp.log(xp.maximum(x, np.exp(llo))) - llo) / (np.log(hi) - llo), (x - lo) / (hi - lo))
 
 
-def from_unit(layout: Layout, u):
+def from_unit(layout: Layout, u, xp=np):
     """The inverse of :func:`to_unit`, clipped into the box."""
     lo, hi, lg = layout.lower, layout.upper, layout.log_scale
     llo = np.log(np.maximum(lo, hi * 1e-8))
-    x = np.where(lg, np.exp(llo + u * (np.log(hi) - llo)), lo + u * (hi - lo))
-    return np.clip(x, lo, hi)
+    x = xp.where(lg, xp.exp(llo + u * (np.log(hi) - llo)), lo + u * (hi - lo))
+    return xp.clip(x, lo, hi)
 
 
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
@@ -128,3 +130,29 @@ def space_filling_starts(spec: Spec, first: np.ndarray, k: int, seed: int) -> np
         return first[None]
     u = design(k - 1, spec.layout.size, seed + 1)
     return np.concatenate([first[None], from_unit(spec.layout, u)])
+
+
+def refine(spec: Spec, cands, unit, total, idx: np.ndarray, points, n: int, xp=np):
+    """Move the grid ``points`` (a mask, (B, K)) to the vertex of the parabola through each one and its two
+    neighbours, axis by axis (at most half a cell), on a regular grid of ``n`` points per axis: a start that
+    close to the minimum saves the solver a step or two.  ``cands`` (B, K, P) and ``total`` (B, K): every set
+    of a chunk at once; ``xp``: numpy, or jax.numpy inside the compiled default fit
+    (:func:`~.solvers.profile_fn`)."""
+    dims = unit.shape[1]
+    grid = total.reshape((total.shape[0],) + (n,) * dims)
+    layout = spec.layout
+    u = to_unit(layout, cands, xp)
+    for ax in range(dims):
+        a = ax + 1
+        pad = [(0, 0)] * (dims + 1)
+        pad[a] = (1, 1)
+        g = xp.pad(grid, pad, constant_values=np.inf)  # no neighbour beyond an edge: not refined there
+        fm = xp.take(g, np.arange(0, n), axis=a)
+        fp = xp.take(g, np.arange(2, n + 2), axis=a)
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            curv = fm - 2.0 * grid + fp
+            ok = xp.isfinite(curv) & (curv > 0)
+            step = xp.where(ok, xp.clip(0.5 * (fm - fp) / xp.where(ok, curv, 1.0), -0.5, 0.5) / n, 0.0)
+        shift = xp.where(points, step.reshape(total.shape[0], -1), 0.0)
+        u = u + shift[..., None] * (np.arange(u.shape[-1]) == idx[ax])
+    return xp.where(points[..., None] & np.isin(np.arange(cands.shape[-1]), idx), from_unit(layout, u, xp), cands)
