@@ -163,13 +163,13 @@ def building():
         _BUILT = None
 
 
-@functools.lru_cache(maxsize=1)
 def exporting() -> bool:
     """Whether this process is building the exported modules (:func:`building`): every function a fit may call
     is prepared then, not only those its first start needs."""
     return _BUILT is not None
 
 
+@functools.lru_cache(maxsize=1)
 def export_key() -> str:
     """What an exported module depends on: :func:`_key` alone (no device: StableHLO is portable)."""
     return _key()
@@ -208,6 +208,13 @@ def _pool():
 COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
+def _with_axis(shape, axis: int, size) -> tuple:
+    """``shape`` with its ``axis`` replaced by ``size`` (a symbol, or "*" in a key)."""
+    shape = list(shape)
+    shape[axis] = size
+    return tuple(shape)
+
+
 class cached:
     """A jitted function whose compiled executables persist on disk, one per argument signature.
 
@@ -218,15 +225,17 @@ class cached:
     (or no cache folder) leaves it a plain jitted function.  ``options`` are
     XLA options for this function's compilation alone (part of its key).
     ``poly`` are the positions of the arguments whose leading axis (samples,
-    starts) may be any size: their exported module (:mod:`brdffit.prebuild`)
-    serves every size, and a first run compiles it without tracing.
+    starts) may be any size, or (position, axis) for another axis: their exported
+    module (:mod:`brdffit.prebuild`) serves every size, and a first run compiles
+    it without tracing.
     """
 
     def __init__(self, name: str, fn=None, enabled: bool = True, options: dict | None = None, poly: tuple = (),
                  build=None):
         self.name, self._fn, self._build = name, fn, build  # build: makes fn (a jitted function) when first needed
         self.enabled = enabled
-        self.poly = tuple(poly)
+        # position -> the axis of its arrays that is symbolic (an int position: the leading one)
+        self.poly = {(p if isinstance(p, int) else p[0]): (0 if isinstance(p, int) else p[1]) for p in poly}
         if options:
             self.name = f"{name}/xla:{sorted(options.items())}"
         self.options = {**COMPILE_OPTIONS, **(options or {})}
@@ -320,13 +329,13 @@ class cached:
         calls) skips the signature lookup of each call (measured 65 us a call)."""
         return self._jax_call(args)
 
-    def prepare_once(self, key, *args) -> None:
-        """:meth:`prepare` unless already asked for ``key`` (the caller's hashable name for the arguments'
-        shapes): the signature of a fit's data, every warm fit, measured 0.1 ms of 4.8.  A build
-        (:func:`building`) prepares every time: each build reports each module."""
+    def prepare_once(self, key, make_args) -> None:
+        """:meth:`prepare` of ``make_args()`` unless already asked for ``key`` (the caller's hashable name for
+        the arguments' shapes): making them and their signature, every warm fit, measured 0.1 ms of 4.8.  A
+        build (:func:`building`) prepares every time: each build reports each module."""
         if key not in self._prepared or _BUILT is not None:
             self._prepared.add(key)
-            self.prepare(*args)
+            self.prepare(*make_args())
 
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
@@ -339,7 +348,9 @@ class cached:
                 self._lite[sig] = _pool().submit(xrt.load, path)
                 return
         sig = signature(args)
-        if sig not in self._calls:
+        # a build exports every function it is asked for, whatever this process has compiled already (a test
+        # process that had fitted the same shapes reported nothing for them)
+        if sig not in self._calls or _BUILT is not None:
             shaped = jax.tree_util.tree_map(
                 lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
                 if hasattr(a, "shape") else a, args)
@@ -362,7 +373,7 @@ class cached:
             leaves, tree = jax.tree_util.tree_flatten(a)
             shapes = [tuple(getattr(x, "shape", ())) for x in leaves]
             dtypes = [str(getattr(x, "dtype", type(x).__name__)) for x in leaves]
-            sig.append((str(tree), tuple((("*",) + sh[1:] if i in self.poly and sh else sh, dt)
+            sig.append((str(tree), tuple((_with_axis(sh, self.poly[i], "*") if i in self.poly and sh else sh, dt)
                                          for sh, dt in zip(shapes, dtypes))))
         key = hashlib.sha256(repr((self.name, tuple(sig), export_key())).encode()).hexdigest()[:40]
         return os.path.join(EXPORTS, key + ".stablehlo")
@@ -402,7 +413,7 @@ class cached:
         for i, a in enumerate(shaped):
             if i in dims:
                 a = jax.tree_util.tree_map(
-                    lambda x, n=dims[i]: jax.ShapeDtypeStruct((n,) + tuple(x.shape[1:]), x.dtype)
+                    lambda x, n=dims[i], ax=self.poly[i]: jax.ShapeDtypeStruct(_with_axis(x.shape, ax, n), x.dtype)
                     if getattr(x, "shape", ()) else x, a)
             args.append(a)
         try:

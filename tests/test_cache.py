@@ -267,3 +267,13 @@ def test_the_runtime_key_is_the_same_with_and_without_jax():
             "import jax; aot.runtime_key.cache_clear(); print(k == aot.runtime_key())")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr
+
+
+def test_a_build_prepares_every_function_whatever_the_process_ran_before():
+    """In build mode every function a fit may call is exported, also in a process that has fitted before (a
+    test run: aot.exporting() was once cached from its first answer outside a build, and the build then
+    exported only the profile's call and the summary)."""
+    assert not aot.exporting()
+    with aot.building():
+        assert aot.exporting()
+    assert not aot.exporting()

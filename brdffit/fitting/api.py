@@ -177,15 +177,18 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
     method = method_for(spec, optimizer)
     t0 = time.perf_counter()
-    d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
     extra = from_unit(spec.layout, design(starts - 1, spec.layout.size, seed + 1)) if starts > 1 else None
     has_sigma = np.asarray(samples.sigma is not None)
     searched = x0 is None and search_mode == "auto" and method in METHODS
     profile = searched and profile_path(spec, method, 0 if extra is None else len(extra))
-    # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a call
-    # for 10,000 x 3 samples, three calls a fit; a profile's one call too: its warm fit 4.9-5.5 against 4.6-4.8
-    # ms put first); the search's host decisions read d_host
-    d = to_device(d_host)
+    if profile:  # one compiled call takes the data as one packed array (search.search_profile)
+        d_host, packed = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale, packed=True)
+        d = d_host
+    else:
+        d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
+        # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a
+        # call for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
+        d = to_device(d_host)
     if searched:
         prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps, profile)
     summ = None
@@ -193,7 +196,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
         # shorter); a profile's is in its one compiled call
         summary_fn(spec).prepare(np.zeros(spec.layout.size), d, has_sigma)
     if profile:
-        out, summ = search_profile(spec, samples, d_host, d, has_sigma, seed, max_steps)
+        out, summ = search_profile(spec, samples, d_host, packed, has_sigma, seed, max_steps)
     elif searched:
         out = search(spec, samples, d_host, d, seed, max_steps, extra, method)
     else:

@@ -113,25 +113,47 @@ def bucket(n: int) -> int:
 
 
 def prepare_data(samples: SampleSet, loss: str, n_pad: int | None = None, use_weights: bool = True,
-                 loss_scale: float | None = None) -> dict:
+                 loss_scale: float | None = None, packed: bool = False):
     """Struct-of-arrays data for the residual, padded to ``n_pad`` rows with zero weight.
 
     Keys: the six direction components ``ix .. oz`` (N,), the values ``y``, the
     residual weights ``w`` and the mask ``m`` (1 where a value is fitted) (N, C),
     ``cos_i`` (N,) for the cosine-weighted losses, and ``scale`` (a 0-d array),
-    the robust losses' scale (:func:`default_loss_scale` unless given).
+    the robust losses' scale (:func:`default_loss_scale` unless given).  With ``packed``, also the one
+    array (7 + 3C, N) whose rows they all are but ``scale`` (:func:`unpack`), returned beside them.
     """
-    return one_set(prepare_stack([samples], loss, n_pad or bucket(samples.n), use_weights, loss_scale), 0)
+    stacked, block = prepare_stack([samples], loss, n_pad or bucket(samples.n), use_weights, loss_scale, True)
+    d = one_set(stacked, 0)
+    return (d, block[:, 0]) if packed else d
 
 
-def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_scale: float | None = None) -> dict:
+#: the rows of a packed data set (:func:`prepare_data`), then y, w and m (C rows each, samples-major within)
+PACKED = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
+
+
+def unpack(block, n_channels: int, scale=1.0) -> dict:
+    """The data dict of a packed set (7 + 3C, N) (numpy or, in a compiled call, jax.numpy): views of its rows.
+
+    One array to put on the device instead of eleven: their per-array cost was 0.41 of a 4.8 ms warm fit
+    (cook_torrance, 10,000 x 3)."""
+    n, c = block.shape[-1], n_channels
+    d = {k: block[i] for i, k in enumerate(PACKED)}
+    for j, k in enumerate(("y", "w", "m")):  # prepare_stack's (C, N) rows hold an (N, C) array each
+        d[k] = block[len(PACKED) + j * c:len(PACKED) + (j + 1) * c].reshape(n, c)
+    d["scale"] = scale
+    return d
+
+
+def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_scale: float | None = None,
+                  with_block: bool = False):
     """:func:`prepare_data` of sets of one channel count, stacked along a leading axis (a batch's chunk), each
-    written straight into its row of the stacked arrays (views of one block, every entry written once)."""
+    written straight into its row of the stacked arrays (views of one block, every entry written once); with
+    ``with_block`` also that block (7 + 3C, B, N)."""
     b, c = len(sets), sets[0].n_channels
     # the arrays are views of one block: allocating and first touching eleven arrays measured 10.5-13 ms for 104
     # sets of 2,560 x 3, one block 6 ms
-    block = aligned_empty((7 + 3 * c, b, n_pad))
-    names = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
+    block = aligned_empty((len(PACKED) + 3 * c, b, n_pad))
+    names = PACKED
     out = {k: block[i] for i, k in enumerate(names)}
     out.update({k: block[7 + j * c:7 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
     out["scale"] = np.empty(b)
@@ -158,7 +180,7 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
             block[2, i, n:] = block[5, i, n:] = 1.0
             for k in ("y", "w", "m"):
                 out[k][i, n:] = 0.0
-    return out
+    return (out, block) if with_block else out
 
 
 #: bytes of alignment at which JAX's CPU client takes a numpy array without copying it

@@ -42,14 +42,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 
 import numpy as np
 
-from .. import aot, xrt
+from .. import aot
 from ..samples import SampleSet
-from .problem import LINEAR_LOSSES, Spec
+from .problem import LINEAR_LOSSES, PACKED, Spec
 from .solution import RESULTS
-from .solvers import profile_fn, scan_fn, solve_fn
+from .solvers import profile_fn, profile_outputs, scan_fn, solve_fn
 from .starts import design, diffuse_floor, from_unit, refine, to_unit
 from .varpro import can_project, shared_basis, split
 
@@ -226,16 +227,17 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
 
     A first fit then compiles its three to five functions two at a time instead of one after another.
     """
-    p = spec.layout.size
-    rows = _row_shapes(d_host)
     if profile_path(spec, method, n_extra) if profile is None else profile:
         # one compiled call (search_profile); the single start's solve, for a search that goes on, is exported
         # at install but not compiled before a fit needs it
         n = np.shape(d_host["y"])[0]
-        profile_fn(spec, max_steps).prepare_once(n, _profile_cands(spec, 0), d_host, np.zeros(min(n, SCAN_ROWS), int),
-                                                 np.asarray(False))
+        profile_fn(spec, max_steps).prepare_once(n, lambda: (
+            _profile_cands(spec, 0), np.broadcast_to(np.zeros(()), (len(PACKED) + 3 * spec.n_channels, n)),
+            np.zeros(min(n, SCAN_ROWS), int), np.asarray(False)))  # the shapes alone
         if not aot.exporting():
             return
+    p = spec.layout.size
+    rows = _row_shapes(d_host)
     if spec.model.surrogate is not None:
         prepare(surrogate_spec(spec), d_host, max_steps=max_steps)
         n_cand = scan_width(spec)  # the starts mapped from the surrogate, and restart()'s scan, padded alike
@@ -565,13 +567,16 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
 
 def profile_path(spec: Spec, method: str | None, n_extra: int = 0) -> bool:
     """Whether a default fit runs :func:`search_profile`: an exact profile (:func:`exact_profile`) solved by
-    variable projection from the scan's best point alone (no starts of the user's), in a process with JAX.
+    variable projection from the scan's best point alone (no starts of the user's), in a process that has
+    imported JAX already (a warm one).
 
-    A one-shot process on :mod:`brdffit.xrt` (JAX not imported) is dominated by loading its executables, not by
-    the host's work between calls: it loads the search's three smaller ones side by side instead (measured, a
-    second ``brdffit fit`` of red_plastic: 0.36-0.43 s against 0.43-0.50 s with the one call; the first, cache
-    empty, 2.0-2.6 against 2.4-2.8 s)."""
-    return exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra and not xrt.wanted()
+    A one-shot process (JAX not imported: :mod:`brdffit.xrt`, or JAX's import still to come) is dominated by
+    loading or compiling its executables, not by the host's work between calls: it gets the search's three
+    smaller ones side by side instead (measured, a second ``brdffit fit`` of red_plastic: 0.36-0.43 s against
+    0.43-0.50 s with the one call; the first, cache empty, 2.0-2.6 against 2.4-2.8 s), and its result is the
+    same bit for bit on either runtime."""
+    return (exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra
+            and "jax" in sys.modules)
 
 
 @functools.lru_cache(maxsize=None)
@@ -585,33 +590,33 @@ def _profile_cands(spec: Spec, seed: int) -> np.ndarray:
     return cands
 
 
-def search_profile(spec: Spec, samples: SampleSet, d_host: dict, d: dict, has_sigma, seed: int = 0,
+def search_profile(spec: Spec, samples: SampleSet, d_host: dict, packed: np.ndarray, has_sigma, seed: int = 0,
                    max_steps: int = 200) -> tuple[Outcome, dict | None]:
     """:func:`search` of a :func:`profile_path` problem, its first start from one compiled call
     (:func:`~.solvers.profile_fn`: the scan on the device's own rows, the best grid point moved to its
-    parabola's vertex, the solve from it and the summary at its solution), then :func:`conclude` as usual.
+    parabola's vertex, the solve from it and the summary at its solution), then :func:`conclude` as usual
+    (a further start, rare, takes the host's arrays ``d_host``; ``packed``: :func:`~.problem.prepare_data`'s).
 
     Returns the outcome and the summary at its solution, or None where a further start won (the caller then
     takes the summary at that one).  Measured on cook_torrance, 10,000 x 3 (``benchmarks/fit_speed.py``): the
     search's host work between its three compiled calls (the rows and their copy, the grid, the ranking) was
-    a third of a warm fit.
+    a third of a warm fit; putting eleven arrays on the device and taking a dozen results back, a sixth.
     """
     rows = scan_index(d_host)
     if rows is None:
         rows = np.arange(np.shape(d_host["y"])[0])
-    costs, x, cost, steps, result, summ = profile_fn(spec, max_steps)(_profile_cands(spec, seed), d, rows,
-                                                                        has_sigma)
-    costs, x = np.asarray(costs), np.asarray(x)
-    cost = float(cost)
+    cands = _profile_cands(spec, seed)
+    out = np.asarray(profile_fn(spec, max_steps)(cands, aot.to_device(packed), rows, has_sigma))
+    costs, x, cost, steps, result, summ = profile_outputs(spec, len(cands), out)
     cost = cost if math.isfinite(cost) else math.inf
 
     def ranking():
         cands, unit, idx = grid_base(spec, scan_rows(d_host), seed)
         return rank_grid(cands, unit, costs.sum(axis=1), spec, idx)
 
-    out = conclude(spec, samples, d_host, d, ranking, None, None, [0], [x], [cost], [int(steps)], [int(result)],
-                   seed, max_steps, "varpro")
-    return out, (summ if len(out.costs) == 1 else None)
+    outcome = conclude(spec, samples, d_host, d_host, ranking, None, None, [0], [x], [cost], [steps], [result],
+                       seed, max_steps, "varpro")
+    return outcome, (summ if len(outcome.costs) == 1 else None)
 
 
 def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0, max_steps: int = 200,

@@ -28,7 +28,7 @@ from ..aot import cached
 from ..models import is_builtin
 from . import varpro
 from .lm import levenberg_marquardt
-from .problem import Spec, jacobian_groups, residuals, residuals_from_prediction
+from .problem import Spec, jacobian_groups, residuals, residuals_from_prediction, unpack
 from .solution import RESULTS, Solution
 from .starts import refine
 from .uncertainty import summary
@@ -132,20 +132,32 @@ def scan_fn(spec: Spec):
     return cached(f"scan/{spec.key}/{project}", build=build, enabled=is_builtin(spec.model), poly=(1,))
 
 
+#: the summary's entries as :func:`profile_fn` returns them: (name, shape in parameters P, boolean)
+PROFILE_SUMMARY = (("rss", (), False), ("n_used", (), False), ("rmse", (), False), ("cov", ("p", "p"), False),
+                   ("at_bound", ("p",), True), ("col_ok", ("p",), True), ("normal", ("p", "p"), False))
+
+
 @functools.lru_cache(maxsize=None)
 def profile_fn(spec: Spec, max_steps: int):
     """The first start of a default fit of a one-parameter profile (:func:`~.search.search_profile`) in one
-    compiled call: (grid candidates (K, P), data, scan rows (R,), has_sigma) -> (scan costs (K, C), x, cost,
-    steps, result, summary).
+    compiled call: (grid candidates (K, P), packed data (7 + 3C, N) (:func:`~.problem.unpack`), scan rows (R,),
+    has_sigma) -> one vector of the scan costs (K, C), x, cost, steps, result and the summary
+    (:data:`PROFILE_SUMMARY`; :func:`profile_outputs` takes it apart).
 
     The scan's rows are taken from the data on the device, the best grid point is moved to the vertex of its
     parabola (:func:`~.starts.refine`, the host's own code on jax.numpy), the projected solve runs from it
-    (as :func:`solve_fn`'s) and the summary is taken at its solution (:func:`summary_fn`'s).
+    (as :func:`solve_fn`'s) and the summary is taken at its solution (:func:`summary_fn`'s).  One array in
+    and one out: the per-array costs of eleven data arrays in and a dozen results out were a sixth of a warm
+    fit (measured below, in :func:`~.search.search_profile`).
     """
     idx = np.array(varpro.split(spec).theta_idx, dtype=int)
     solve = _varpro_solve(spec, max_steps)
+    c = spec.n_channels
 
-    def profile(cands, d, rows, has_sigma):
+    def profile(cands, packed, rows, has_sigma):
+        # each array its own buffer: as slices of the one array the solve's loop took 1 ms more (4.06 against
+        # 2.99 ms, cook_torrance 10,000 x 3), the copies cost a few microseconds
+        d = jax.lax.optimization_barrier(unpack(packed, c, jnp.ones((), packed.dtype)))
         sub = {k: (jnp.take(v, rows, axis=0) if jnp.ndim(v) else v) for k, v in d.items()}
         costs = varpro.scan_costs(spec, cands[:, idx], sub)
         costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
@@ -155,10 +167,31 @@ def profile_fn(spec: Spec, max_steps: int):
         n = round(total.shape[0] ** (1.0 / idx.size))  # a regular grid's points per axis
         start = refine(spec, cands[None], np.zeros((1, idx.size)), total[None], idx, points, n, jnp)[0, best]
         sol = solve(start, d)
-        return costs, sol.x, sol.cost, sol.steps, sol.result, summary(spec, sol.x, d, has_sigma)
+        summ = summary(spec, sol.x, d, has_sigma)
+        parts = [costs, sol.x, sol.cost, sol.steps, sol.result] + [summ[k] for k, _, _ in PROFILE_SUMMARY]
+        return jnp.concatenate([jnp.ravel(q).astype(packed.dtype) for q in parts])
 
     return cached(f"profile/{spec.key}/{max_steps}", build=lambda: jax.jit(profile), enabled=is_builtin(spec.model),
-                  poly=(1, 2))
+                  poly=((1, -1), 2))
+
+
+def profile_outputs(spec: Spec, k: int, out: np.ndarray):
+    """:func:`profile_fn`'s vector taken apart (views): scan costs (K, C), x, cost, steps, result, summary."""
+    p, c = spec.layout.size, spec.n_channels
+    at = 0
+
+    def take(shape):
+        nonlocal at
+        size = int(np.prod(shape))
+        at += size
+        return out[at - size:at].reshape(shape)
+
+    costs, x, cost, steps, result = take((k, c)), take((p,)), take(()), take(()), take(())
+    summ = {}
+    for name, shape, boolean in PROFILE_SUMMARY:
+        v = take(tuple(p for _ in shape))
+        summ[name] = v != 0 if boolean else v
+    return costs, x, float(cost), int(steps), int(result), summ
 
 
 _MAPPED: dict = {}
