@@ -152,10 +152,10 @@ def prepare_stack(sets, loss: str, n_pad: int, use_weights: bool = True, loss_sc
     b, c = len(sets), sets[0].n_channels
     # the arrays are views of one block: allocating and first touching eleven arrays measured 10.5-13 ms for 104
     # sets of 2,560 x 3, one block 6 ms
-    block = aligned_empty((len(PACKED) + 3 * c, b, n_pad))
-    names = PACKED
-    out = {k: block[i] for i, k in enumerate(names)}
-    out.update({k: block[7 + j * c:7 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
+    k0 = len(PACKED)
+    block = aligned_empty((k0 + 3 * c, b, n_pad))
+    out = {k: block[i] for i, k in enumerate(PACKED)}
+    out.update({k: block[k0 + j * c:k0 + (j + 1) * c].reshape(b, n_pad, c) for j, k in enumerate(("y", "w", "m"))})
     out["scale"] = np.empty(b)
     robust = loss in ROBUST_LOSSES
     for i, samples in enumerate(sets):

@@ -441,10 +441,9 @@ def _noise(spec: Spec, samples: SampleSet) -> tuple[float, int] | None:
     return per_cost, max(int(samples.mask.sum()) - spec.layout.size, 1)
 
 
-def _unexplained(spec: Spec, samples: SampleSet, cost: float, sigmas: float = CHI2_SIGMAS, noise=False) -> bool:
+def _unexplained(noise: tuple[float, int] | None, cost: float, sigmas: float = CHI2_SIGMAS) -> bool:
     """Whether the data's sigmas say the cost is too high to be noise: the chi-square more than ``sigmas`` of
-    its standard deviations above its degrees of freedom.  ``noise``: :func:`_noise` where the caller has it."""
-    noise = _noise(spec, samples) if noise is False else noise
+    its standard deviations above its degrees of freedom (``noise``: :func:`_noise`'s; None: no test)."""
     if noise is None or not math.isfinite(cost):
         return False
     per_cost, dof = noise
@@ -459,11 +458,11 @@ def first_starts(cands: np.ndarray, unit: np.ndarray, minima: np.ndarray, extra=
     return starts, [0]
 
 
-def _worth_a_second(spec: Spec, samples: SampleSet, cost: float, noise=False) -> bool:
+def _worth_a_second(noise: tuple[float, int] | None, cost: float) -> bool:
     """Whether the scan's second basin deserves a start: always without sigmas (nothing else can tell a
     false minimum), with sigmas when the chi-square is more than one standard deviation above its degrees
     of freedom (16% of right fits; a false minimum's excess is far larger)."""
-    return not _testable(spec, samples) or _unexplained(spec, samples, cost, sigmas=1.0, noise=noise)
+    return noise is None or _unexplained(noise, cost, sigmas=1.0)
 
 
 def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit, minima, first, xs, costs, steps, results,
@@ -509,7 +508,7 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
             break
     tried = list(first)
     second_won = False
-    if _worth_a_second(spec, samples, min(costs), noise):
+    if _worth_a_second(noise, min(costs)):
         cands, unit, minima = ranking()
         second = [i for i in _distinct(np.concatenate([[0], np.flatnonzero(minima)]), unit, FIRST) if i not in tried]
         if second:
@@ -525,7 +524,7 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
         for j, x0 in enumerate(pool):  # every cost is finite or inf (_solve): min() is the best
             b = min(costs)
             if j >= n_more and np.isfinite(b) and settled() and \
-                    (not _unexplained(spec, samples, b, noise=noise) or stale >= PATIENCE):
+                    (not _unexplained(noise, b) or stale >= PATIENCE):
                 # the space-filling starts are for data still unexplained (or nothing finite or settled), and
                 # stop after PATIENCE in a row found nothing lower: a model that cannot fit the data (real data
                 # and a model that differs) is not searched on for a false minimum that is not there
@@ -535,12 +534,12 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
             c = np.asarray(costs)
             b = float(c.min())
             if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
-                    not _unexplained(spec, samples, b, noise=noise) and settled():
+                    not _unexplained(noise, b) and settled():
                 return  # the best cost found twice, and the data explained: enough
 
     best = float(min(costs))
     escalated = False
-    if _unexplained(spec, samples, best, noise=noise) or second_won or not np.isfinite(best) or not settled():
+    if _unexplained(noise, best) or second_won or not np.isfinite(best) or not settled():
         escalated = True
         cands, unit, minima = ranking()
         if exact_profile(spec):
