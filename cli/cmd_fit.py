@@ -8,8 +8,9 @@ import os
 def add_parser(sub):
     p = sub.add_parser("fit", help="fit models to gonioreflectometer samples (CSV, MERL .binary, ASTM)")
     p.add_argument("file", help="sample file, or a folder of sample files (batch fit)")
-    p.add_argument("--model", "-m", default="cook_torrance",
-                   help="model name, a sum such as lambert+ggx, a comma list, or 'all' (default cook_torrance)")
+    p.add_argument("--model", "-m", action="append", metavar="NAME",
+                   help="model name, a sum such as lambert+ggx, a comma list, or 'all'; repeatable, every one is "
+                   "fitted (default cook_torrance)")
     p.add_argument("--optimizer", default="auto", help="solver: auto, varpro, lm, optimistix-lm|dogleg|gn|bfgs, "
                    "jaxopt-lbfgsb, nlopt-lbfgs|slsqp|bobyqa|crs2|isres|mlsl|direct, scipy-trf (default auto)")
     p.add_argument("--loss", default="wls", help="wls, cosine, log, cbrt, huber, cauchy (default wls)")
@@ -108,17 +109,23 @@ def print_posterior(post) -> None:
     print(f"  {m['message']}")
 
 
-def _models(text):
+def _models(given) -> list[str]:
+    """The models of every ``--model`` (each a name, a sum, a comma list or 'all'), in order, each once."""
     import brdffit
     from brdffit.errors import BrdfError
 
-    if text.strip() == "all":
-        return brdffit.list_models()
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    if not names:
-        raise BrdfError(f"--model '{text}': no model named (e.g. --model cook_torrance, or a list a,b)")
-    for n in names:
-        brdffit.get_model(n)  # validates
+    names: list[str] = []
+    for text in given or ["cook_torrance"]:
+        if text.strip() == "all":
+            found = brdffit.list_models()
+        else:
+            found = [t.strip() for t in text.split(",") if t.strip()]
+            if not found:
+                raise BrdfError(f"--model '{text}': no model named (e.g. --model cook_torrance, or a list a,b)")
+        for n in found:
+            brdffit.get_model(n)  # validates
+            if n not in names:
+                names.append(n)
     return names
 
 

@@ -373,6 +373,20 @@ def test_cli_fit_writes_result_and_compares_models(tmp_path):
     assert js["params"]["roughness"] == pytest.approx(0.45, abs=0.005)
 
 
+def test_every_repeated_model_option_is_fitted_each_model_once():
+    # argparse's plain option kept the last --model alone: "-m cook_torrance -m lambert" fitted lambert only
+    sys.path.insert(0, ROOT)
+    from cli.cmd_fit import _models
+    from cli.main import build_parser
+
+    args = build_parser().parse_args(["fit", "x.csv", "-m", "cook_torrance", "-m", "lambert,ggx", "-m", "lambert"])
+    assert _models(args.model) == ["cook_torrance", "lambert", "ggx"]
+    assert _models(build_parser().parse_args(["fit", "x.csv"]).model) == ["cook_torrance"]
+    assert _models(["lambert", "all"]) == ["lambert"] + [m for m in brdffit.list_models() if m != "lambert"]
+    with pytest.raises(BrdfError, match="unknown model 'glass'"):
+        _models(["lambert", "glass"])
+
+
 def test_cli_batch_folder(tmp_path):
     src = tmp_path / "in"
     src.mkdir()

@@ -195,7 +195,10 @@ def test_a_compressed_jacobian_equals_the_full_one(model):
     if varpro.can_project(spec) and varpro.split(spec).channel_theta:
         idx = np.array(varpro.split(spec).theta_idx)
         g = jacobian_groups(spec, idx)
-        f = lambda t: varpro.residuals_and_colours(spec, t, d)  # noqa: E731
+        def f(t):  # the solve's residuals keep their (N, C) shape: flattened, sample-major, as the groups read them
+            r, cols = varpro.residuals_and_colours(spec, t, d)
+            return r.ravel(), cols
+
         full = jax.jacfwd(lambda t: f(t)[0])(x[idx]).T
         np.testing.assert_allclose(expand(jacobian_rows(f, x[idx], g)[2], g), full, rtol=1e-10,
                                    atol=1e-10 * float(jnp.abs(full).max()))

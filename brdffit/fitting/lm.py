@@ -70,8 +70,10 @@ def jacobian_rows(f, x, groups=None):
 
 
 def normal_equations(rows, groups=None):
-    """[v J]'[v J] for residual-like rows ``rows`` (Q + G, M) whose last G are the Jacobian's rows of
+    """[v J]'[v J] for residual-like rows ``rows`` (Q + G, M...) whose last G are the Jacobian's rows of
     :func:`jacobian_rows` (compressed where ``groups``): the (Q + P, Q + P) matrix of every sum over M.
+    Each row may keep the residuals' own shape (N, C), as a projected solve's do (see
+    :func:`~.varpro.residuals_and_colours`).
 
     Compressed, the sums are taken per channel over the G tangents, (G + Q)^2 M products instead of
     (P + Q)^2 M, and the P columns' sums assembled from them: the column of entry j is its group's tangent in
@@ -92,7 +94,7 @@ def normal_equations(rows, groups=None):
             return jnp.stack([jnp.stack([s[min(a, b), max(a, b)] for b in range(q)]) for a in range(q)])
         # materialised once: without the barrier XLA computed the rows twice, for the product and for its
         # transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms, with it 5.9-6.1)
-        rows = jax.lax.optimization_barrier(rows)
+        rows = jax.lax.optimization_barrier(rows.reshape(rows.shape[0], -1))
         return rows @ rows.T
     _, group, mask = groups
     c = mask.shape[1]
@@ -154,7 +156,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
                         groups=None):
     """Minimise 0.5 ||fun(x, *args)||^2 subject to lower <= x <= upper.
 
-    ``fun`` maps a (P,) vector to an (M,) residual vector (with ``has_aux``, to
+    ``fun`` maps a (P,) vector to an array of residuals of any fixed shape (with ``has_aux``, to
     ``(residuals, aux)``; the aux of the solution is returned beside it).
     Everything is traceable: call it inside ``jax.jit`` and ``jax.vmap``.  The
     residual function appears once in the compiled loop: the start is evaluated

@@ -28,7 +28,7 @@ from ..aot import cached
 from ..models import is_builtin
 from . import varpro
 from .lm import levenberg_marquardt
-from .problem import Spec, jacobian_groups, residuals, residuals_from_prediction, unpack
+from .problem import Spec, jacobian_groups, predict, residuals, residuals_from_prediction, unpack
 from .solution import RESULTS, Solution
 from .starts import refine
 from .uncertainty import summary
@@ -64,8 +64,9 @@ def _lm_solve(spec: Spec, max_steps: int, continuation: bool = True):
     shape = ~layout.per_channel
     groups = jacobian_groups(spec)
 
-    def fun(x, d):
-        return residuals(spec, x, d)
+    def fun(x, d):  # (N, C), not flattened (see varpro.residuals_and_colours): one channel's solve (no groups)
+        # of ggx_conductor on 10,000 samples measured 6.6 ms flattened, 4.8 ms so; with groups alike
+        return residuals_from_prediction(spec, predict(spec, x, d), d)
 
     def solve(x0, d) -> Solution:
         x0 = jnp.clip(x0, lo, hi)
@@ -175,23 +176,29 @@ def profile_fn(spec: Spec, max_steps: int):
                   poly=((1, -1), 2))
 
 
-def profile_outputs(spec: Spec, k: int, out: np.ndarray):
-    """:func:`profile_fn`'s vector taken apart (views): scan costs (K, C), x, cost, steps, result, summary."""
-    p, c = spec.layout.size, spec.n_channels
-    at = 0
-
-    def take(shape):
-        nonlocal at
-        size = int(np.prod(shape))
+@functools.lru_cache(maxsize=None)
+def _profile_layout(p: int, c: int, k: int) -> tuple:
+    """Where :func:`profile_fn`'s vector holds each output: (name, start, stop, shape, boolean), in order."""
+    shapes = [("costs", (k, c), False), ("x", (p,), False), ("cost", (), False), ("steps", (), False),
+              ("result", (), False)] + [(n, tuple(p for _ in shape), b) for n, shape, b in PROFILE_SUMMARY]
+    out, at = [], 0
+    for name, shape, boolean in shapes:
+        size = int(np.prod(shape, dtype=int))
+        out.append((name, at, at + size, shape, boolean))
         at += size
-        return out[at - size:at].reshape(shape)
+    return tuple(out)
 
-    costs, x, cost, steps, result = take((k, c)), take((p,)), take(()), take(()), take(())
-    summ = {}
-    for name, shape, boolean in PROFILE_SUMMARY:
-        v = take(tuple(p for _ in shape))
-        summ[name] = v != 0 if boolean else v
-    return costs, x, float(cost), int(steps), int(result), summ
+
+def profile_outputs(spec: Spec, k: int, out: np.ndarray):
+    """:func:`profile_fn`'s vector taken apart (views): scan costs (K, C), x, cost, steps, result, summary.
+
+    The offsets are computed once per shape: computed at every call they were 0.07 ms of a 4 ms warm fit."""
+    parts = {}
+    for name, start, stop, shape, boolean in _profile_layout(spec.layout.size, spec.n_channels, k):
+        v = out[start:stop].reshape(shape)
+        parts[name] = v != 0 if boolean else v
+    summ = {name: parts[name] for name, _, _ in PROFILE_SUMMARY}
+    return parts["costs"], parts["x"], float(parts["cost"]), int(parts["steps"]), int(parts["result"]), summ
 
 
 _MAPPED: dict = {}

@@ -233,10 +233,16 @@ def assemble(spec: Spec, theta, cols):
 
 def residuals(spec: Spec, theta, d):
     """The weighted residuals (flat, N * C) at theta with the projected parameters at their optimum."""
-    return residuals_and_colours(spec, theta, d)[0]
+    return residuals_and_colours(spec, theta, d)[0].ravel()
 
 
 def residuals_and_colours(spec: Spec, theta, d):
-    """The weighted residuals (flat) and the projected parameters (K, C) they are optimal for."""
+    """The weighted residuals (N, C) and the projected parameters (K, C) they are optimal for.
+
+    Not flattened: the solve's sums of products (:func:`~.lm.normal_equations`) then take them as they are.
+    Flattened, in a module exported with a symbolic sample axis (:mod:`brdffit.aot`), XLA wrote the residuals
+    and their tangent out and read them back for each sum: cook_torrance's evaluation (10,000 x 3) measured
+    18-25% slower than traced; not flattened, exported and traced ran alike, and as fast as the traced flat one.
+    """
     cols, f = project(spec, theta, d)
-    return (d["w"] * (f - d["y"])).ravel(), cols
+    return d["w"] * (f - d["y"]), cols
