@@ -34,8 +34,12 @@ LAMBDA_MAX = 1e16
 #: gtol test, scale-free and blind to directions the data do not determine) means "stationary"
 STATIONARY = 1e-5
 #: a cost-reduction stop where the Gauss-Newton model at the point still promises more than this fraction of the
-#: cost is creeping, not converged (a heavily damped step along a flat ridge): the damping is reset, once
+#: cost is creeping, not converged (a heavily damped step along a flat ridge): the damping is reset, at most
+#: RESETS times.  Once was not enough: ward on goniometer data that determine ks and alpha_y only in combination
+#: (the sweep's ward/gonio/4) stopped after one reset at alpha_y 1.1e-4, chi-square 1771 against the truth's
+#: 1723, or reached its bound at 1e-4 (1720), by the rounding of the solve's sums; with three it reached the bound
 RIDGE = 1e-6
+RESETS = 3
 #: at most this many rows take their sums as elementwise products (:func:`normal_equations`), not a matrix product
 SUMS = 3
 
@@ -52,7 +56,7 @@ class LMState(NamedTuple):
     nu: jnp.ndarray  #: growth factor of the damping after a rejected step
     result: jnp.ndarray  #: a RESULTS code; RUNNING until a test ends the loop
     step: jnp.ndarray  #: steps taken; 0 until the start itself has been evaluated
-    reset: jnp.ndarray  #: whether the damping has been reset after a creeping cost-reduction stop
+    reset: jnp.ndarray  #: how many times the damping has been reset after a creeping cost-reduction stop
 
 
 def jacobian_rows(f, x, groups=None):
@@ -207,13 +211,14 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
         # the cost-reduction test also passes for a tiny step of a heavily damped solve creeping along a flat
         # ridge (measured: ward on in-plane data stopped 4% above its optimum, or not, by rounding).  There the
-        # undamped model still promises a real decrease: reset the damping and go on, once; a second such stop
-        # ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not converged).
+        # undamped model still promises a real decrease: reset the damping and go on, up to RESETS times; the next
+        # such stop ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not
+        # converged).
         # over the columns the data determine: a column of zeros (a parameter the data do not depend on) made
         # the undamped system singular, its step 0 and its promise 0
         gn, gn_ok = _solve(a, g, _free(x, g, lower, upper) & informative, 0.0, finite=True)
         promised = -(g @ gn) - 0.5 * gn @ (a @ gn)
-        creeping = small_f & ~s.reset & (promised > RIDGE * c)
+        creeping = small_f & (s.reset < RESETS) & (promised > RIDGE * c)
         # and the Gauss-Newton decrement: where even the undamped step promises at most ftol of the cost, the
         # point is the optimum to that tolerance (MINPACK's ftol test on the predicted reduction).  Without it a
         # solve whose last accepted step lowered the cost by a hair more than ftol went on rejecting steps that
@@ -222,7 +227,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         small_f = (small_f & ~creeping) | (~first & gn_ok & jnp.isfinite(c) & (jnp.abs(promised) <= ftol * c))
         lam = jnp.where(creeping, LAMBDA_0, lam)
         nu = jnp.where(creeping, 2.0, nu)
-        reset = s.reset | creeping
+        reset = s.reset + creeping.astype(s.reset.dtype)  # a count
         n = s.step + 1
         result = jnp.select(
             [first & ~jnp.isfinite(cost_new), small_g, small_f, small_x, stalled & stationary, stalled,
@@ -235,7 +240,7 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
     p = x0.shape[0]
     init = LMState(x0, jnp.zeros((), x0.dtype), jnp.zeros(p, x0.dtype), jnp.zeros((p, p), x0.dtype),
                    jax.tree_util.tree_map(zeros, shapes[1]), jnp.asarray(LAMBDA_0, x0.dtype),
-                   jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0), jnp.asarray(False))
+                   jnp.asarray(2.0, x0.dtype), jnp.asarray(RESULTS.RUNNING), jnp.asarray(0), jnp.asarray(0))
     end = jax.lax.while_loop(lambda s: s.result == RESULTS.RUNNING, body, init)
     sol = Solution(end.x, end.cost, jnp.maximum(end.step - 1, 0), end.result)
     return (sol, end.aux) if has_aux else sol
