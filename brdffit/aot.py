@@ -333,13 +333,13 @@ class cached:
         """:meth:`prepare` of ``make_args()`` unless already asked for ``key`` (the caller's hashable name for
         the arguments' shapes): making them and their signature, every warm fit, measured 0.1 ms of 4.8.  A
         build (:func:`building`) prepares every time: each build reports each module."""
-        if key not in self._prepared or _BUILT is not None:
+        if key not in self._prepared or exporting():
             self._prepared.add(key)
             self.prepare(*make_args())
 
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
-        if xrt.wanted() and self.enabled and _BUILT is None:
+        if xrt.wanted() and self.enabled and not exporting():
             sig = xrt.signature(args)
             if sig in self._lite:
                 return
@@ -350,11 +350,11 @@ class cached:
         sig = signature(args)
         # a build exports every function it is asked for, whatever this process has compiled already (a test
         # process that had fitted the same shapes reported nothing for them)
-        if sig not in self._calls or _BUILT is not None:
+        if sig not in self._calls or exporting():
             shaped = jax.tree_util.tree_map(
                 lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
                 if hasattr(a, "shape") else a, args)
-            if _BUILT is not None:
+            if exporting():
                 self._export(shaped)
                 return
             path = self._path(sig)

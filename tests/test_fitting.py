@@ -373,9 +373,9 @@ def test_cli_fit_writes_result_and_compares_models(tmp_path):
     assert js["params"]["roughness"] == pytest.approx(0.45, abs=0.005)
 
 
-def test_every_repeated_model_option_is_fitted_each_model_once():
+def test_every_repeated_model_option_is_fitted_each_model_once(monkeypatch):
     # argparse's plain option kept the last --model alone: "-m cook_torrance -m lambert" fitted lambert only
-    sys.path.insert(0, ROOT)
+    monkeypatch.syspath_prepend(ROOT)
     from cli.cmd_fit import _models
     from cli.main import build_parser
 
