@@ -81,6 +81,59 @@ def compare(sets, repeat: int = 3) -> dict:
             "scipy_worse": len(worse), "scipy_better": len(better)}
 
 
+class _Timed:
+    """A batch's compiled, mapped function whose calls are waited for and timed (``spent``: seconds in them)."""
+
+    def __init__(self, fn, spent: list):
+        self._fn, self._spent = fn, spent
+
+    def __call__(self, *args):
+        import jax
+
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(self._fn(*args))
+        self._spent[0] += time.perf_counter() - t0
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self._fn, name)
+
+
+def ceiling(sets, loop_s: float, repeat: int = 3) -> dict:
+    """What bounds the batch against the loop of single fits on this machine: the batch on one thread, its
+    compiled calls timed (waited for) apart from its host work.  A batch on ``cores`` cores takes at least its
+    compiled work per set over ``cores`` (perfect scaling, no host work at all), so the loop over the batch is at
+    most ``loop per set / (compiled per set / cores)``."""
+    from brdffit import fitting
+    from brdffit.fitting import batch
+
+    spent = [0.0]
+    real, env = batch._batched, os.environ.get("BRDFFIT_THREADS")
+    cores = batch.threads()
+    os.environ["BRDFFIT_THREADS"] = "1"
+    batch._batched = lambda *a: _Timed(real(*a), spent)
+    try:
+        fitting.fit_batch(sets, "cook_torrance", progress=False)
+        best = None
+        for _ in range(repeat):
+            spent[0] = 0.0
+            t0 = time.perf_counter()
+            fitting.fit_batch(sets, "cook_torrance", progress=False)
+            run = (time.perf_counter() - t0, spent[0])
+            best = run if best is None or run[0] < best[0] else best
+    finally:
+        batch._batched = real
+        if env is None:
+            os.environ.pop("BRDFFIT_THREADS", None)
+        else:
+            os.environ["BRDFFIT_THREADS"] = env
+    k = len(sets)
+    compiled = best[1] / k
+    return {"cores": cores, "one_thread_ms": 1e3 * best[0] / k, "compiled_ms": 1e3 * compiled,
+            "host_ms": 1e3 * (best[0] - best[1]) / k, "loop_ms": 1e3 * loop_s / k,
+            "most_over_loop": (loop_s / k) / (compiled / cores)}
+
+
 def curve(sizes, n: int, out: str | None) -> list[dict]:
     from brdffit import fitting
 
@@ -127,7 +180,8 @@ def main(argv=None) -> int:
     ap.add_argument("--curve-n", type=int, default=300)
     ap.add_argument("-o", "--output", help="folder for the curve's CSV and plot")
     args = ap.parse_args(argv)
-    r = compare(materials(args.sets, args.n))
+    sets = materials(args.sets, args.n)
+    r = compare(sets)
     print(f"{r['sets']} cook_torrance sets x {args.n} samples x 3 channels, warm, best of 3:")
     print(f"  fit_batch        {r['batch_s']:8.3f} s")
     print(f"  loop of fit      {r['loop_s']:8.3f} s   ({r['loop_over_batch']:.1f}x the batch)")
@@ -136,6 +190,11 @@ def main(argv=None) -> int:
           f"from scipy {r['max_rel_diff_scipy']:.1e} where scipy reached the same cost "
           f"({r['sets'] - r['scipy_worse'] - r['scipy_better']} sets; scipy stopped at a higher cost on "
           f"{r['scipy_worse']}, a lower one on {r['scipy_better']})")
+    c = ceiling(sets, r["loop_s"])
+    print(f"  the batch on one thread: {c['one_thread_ms']:.2f} ms per set, {c['compiled_ms']:.2f} ms of it in its "
+          f"compiled calls, {c['host_ms']:.2f} ms on the host; the loop {c['loop_ms']:.2f} ms per fit.  On "
+          f"{c['cores']} cores a batch is at most {c['most_over_loop']:.1f}x the loop (its compiled work alone, "
+          f"split perfectly)")
     if args.curve:
         print("curve:")
         curve([int(k) for k in args.curve.split(",")], args.curve_n, args.output)

@@ -607,7 +607,9 @@ def search_profile(spec: Spec, samples: SampleSet, d_host: dict, packed: np.ndar
     if rows is None:
         rows = np.arange(np.shape(d_host["y"])[0])
     cands = _profile_cands(spec, seed)
-    out = np.asarray(profile_fn(spec, max_steps)(cands, aot.to_device(packed), rows, has_sigma))
+    # the packed array as it is, not put on the device first: the compiled call takes a host array (aligned,
+    # uncopied) for 0.02 ms, jax.device_put measured 0.2 ms of a 4.8-5.1 ms warm fit (cook_torrance, 10,000 x 3)
+    out = np.asarray(profile_fn(spec, max_steps)(cands, packed, rows, has_sigma))
     costs, x, cost, steps, result, summ = profile_outputs(spec, len(cands), out)
     cost = cost if math.isfinite(cost) else math.inf
 
