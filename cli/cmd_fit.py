@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 
 def add_parser(sub):
@@ -202,11 +203,14 @@ def _batch(args, models):
             if getattr(executor, "cluster", None) is not None:
                 executor.cluster.close()
     for r in report.rows:
-        if r["status"] == "error":
-            print(f"{r['file']}: error: {r['error']}")
+        if r["status"] == "error":  # one line each, on stderr, naming the file (most errors name it already)
+            err = r["error"] if r["file"] in r["error"] else f"{r['file']}: {r['error']}"
+            print(f"brdffit fit: error: {err}", file=sys.stderr)
     print(f"{report.fitted} files fitted in {report.seconds:.1f} s ({report.rate:.3g} sets/s), {report.skipped} "
           f"already fitted, {report.failed} failed; wrote the fit files and summary.csv to {args.output}")
-    return 0
+    # an input that failed fails the run (status 1: the others are fitted and written; 2 is kept for bad options
+    # and a bad single file), so that a script or scheduler running a batch overnight sees it
+    return 1 if report.failed else 0
 
 
 def _executor(args):

@@ -37,8 +37,12 @@ def test_cli_folder_models_options_names_and_summary(tmp_path):
     out = tmp_path / "out"
     r = run_cli("fit", src, "--model", "cook_torrance,lambert", "--starts", "3", "--seed", "2", "--max-steps", "150",
                 "-o", out, "--quiet")
-    assert r.returncode == 0, r.stderr
+    # an input that failed fails the run (status 1), the others fitted; its error one line on stderr
+    assert r.returncode == 1, r.stderr
     assert "sets/s" in r.stdout and "1 failed" in r.stdout
+    errors = [line for line in r.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and errors[0].startswith("brdffit fit: error: ") and "same.astm" in errors[0]
+    assert "Traceback" not in r.stderr
     names = sorted(os.listdir(out))
     assert "same.csv.fit.json" in names and "same.astm.fit.json" not in names and "summary.csv" in names
     with open(out / "summary.csv", newline="") as f:
