@@ -384,6 +384,11 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
           "walkers", max_memory)
     rng = np.random.default_rng(seed)
     p0 = prob.initial_ball(walkers, rng)
+    if not np.isfinite(prob(p0)).any():  # (emcee's first call, all walkers at once: the same executable)
+        # no walker could ever move: emcee ran the whole chain in place, with numpy's warnings, and returned it
+        raise BrdfError(f"{samples.provenance.get('file', 'samples')}: MCMC cannot start: the log-probability is "
+                        f"not finite about the fit (its loss is {fit_result.loss:g}: check the data for huge values "
+                        f"or tiny sigmas)")
     sampler = emcee.EnsembleSampler(walkers, prob.n_dim, prob, vectorize=True)
     sampler.random_state = np.random.RandomState(seed).get_state()
     t0 = time.perf_counter()

@@ -159,6 +159,40 @@ def test_a_huge_value_gives_strict_json_and_no_convergence(tmp_path):
     assert "not finite" in r.stdout + r.stderr
 
 
+def test_a_tiny_sigma_gives_strict_json_and_no_convergence(tmp_path):
+    # sigma 1e-300 passes the reader (it is positive), but its weight squared overflows: the normal matrix is not
+    # finite, and the identifiability words' eigen-decomposition raised LinAlgError (a traceback, exit 1)
+    with open(RED) as f:
+        lines = f.read().splitlines()
+    cells = lines[12].split(",")
+    cells[7] = "1e-300"  # sigma_r of one sample
+    lines[12] = ",".join(cells)
+    p = tmp_path / "tiny.csv"
+    p.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", p, "-o", out)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    doc = _strict(out.read_text())
+    assert doc["converged"] is False
+    assert "not finite" in r.stdout + r.stderr
+
+
+def test_a_set_whose_normal_matrix_is_not_finite_does_not_sink_its_batch():
+    # a batch takes the eigen-decompositions of a whole chunk in one call: one set's non-finite normal matrix
+    # made it raise for every set of the chunk
+    truth = {"kd": [0.5, 0.2, 0.1], "f0": [0.04, 0.05, 0.06], "roughness": 0.3}
+    good = [synth.generate("cook_torrance", truth, "hemisphere", seed=i, noise=NOISE, n=400)[0] for i in range(3)]
+    sigma = good[1].sigma.copy()
+    sigma[10, 0] = 1e-300
+    bad = brdffit.SampleSet(good[1].wi, good[1].wo, good[1].values, sigma=sigma, channels=good[1].channels)
+    results = fitting.fit_batch([good[0], bad, good[2]], "cook_torrance")
+    assert [r.converged for r in results] == [True, False, True]
+    assert any("not finite" in w for w in results[1].warnings)
+    assert not any("identifiable" in w for w in results[1].warnings)  # the data's design is not the problem
+    for r, s in zip((results[0], results[2]), (good[0], good[2])):
+        np.testing.assert_allclose(r.x, fitting.fit(s, "cook_torrance").x, rtol=1e-6, atol=1e-9)
+
+
 # --- one line, never a traceback ---------------------------------------------------------------------------
 @pytest.mark.parametrize("models", ["", ",", " , "])
 def test_empty_model_lists(models):

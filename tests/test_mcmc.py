@@ -101,6 +101,26 @@ def test_walkers_rechecked_with_channels():
         mcmc.sample(s, r, walkers=4, steps=10, progress=False)
 
 
+def test_a_fit_whose_loss_is_not_finite_is_not_sampled(tmp_path):
+    # a sigma of 1e-300 (its weight squared overflows): every walker's log-probability is -inf, and emcee ran the
+    # whole chain without a move, printing numpy's "invalid value" warnings, and wrote that chain as a posterior
+    f = tmp_path / "s.csv"
+    synth.write_generated(f, *synth.generate("oren_nayar", {"albedo": [0.5, 0.4, 0.3], "sigma": 0.5}, "hemisphere",
+                                             seed=0, noise=NOISE, n=100))
+    lines = f.read_text().splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("theta_i"))
+    names = lines[head].split(",")
+    cells = lines[head + 1].split(",")
+    cells[names.index("sigma_r") if "sigma_r" in names else names.index("sigma")] = "1e-300"
+    lines[head + 1] = ",".join(cells)
+    f.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fit.json"
+    p = run_cli("fit", f, "--model", "oren_nayar", "--mcmc", "--steps", "100", "-o", out)
+    assert p.returncode == 2 and not out.exists(), (p.returncode, p.stderr[-2000:])
+    err = p.stderr.strip()
+    assert err.count("\n") == 0 and "MCMC cannot start" in err and "Traceback" not in err, err
+
+
 def test_cli_bad_walkers(tmp_path):
     f = tmp_path / "s.csv"
     synth.write_generated(f, *synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=50))

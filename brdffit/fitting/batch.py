@@ -36,7 +36,7 @@ from .problem import Spec, bucket, check_enough_samples, one_set, prepare_stack
 from .solvers import mapped_fn as _batched
 from .solvers import scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, to_unit
-from .uncertainty import stderr_and_corr
+from .uncertainty import eigen, stderr_and_corr
 
 
 def threads() -> int:
@@ -263,7 +263,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             summ = {k: np.asarray(v)[:n_live] for k, v in summ.items()}
             # the standard errors, correlations and eigen-decompositions of all sets in one numpy call each
             sd, corr = stderr_and_corr(summ)
-            ev, vec = np.linalg.eigh(summ["normal"])
+            ev, vec = eigen(summ["normal"])
             per = (time.perf_counter() - t0) / n_live
             return [result_of(spec, s, o.x, {k: v[j] for k, v in summ.items()}, o.steps, o.result, method, per,
                               starts, o.costs if len(o.costs) > 1 else (), batch=True, outcome=o,

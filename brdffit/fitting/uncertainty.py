@@ -140,17 +140,33 @@ def stderr_and_corr(s: dict) -> tuple[np.ndarray, np.ndarray]:
     return sd, corr
 
 
+def eigen(normal) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of normal matrices (P, P), or stacked (..., P, P): a matrix that is not finite (a weight
+    so large that its square overflows, 1 / sigma^2 of sigma 1e-300) gets NaN eigenvalues and unit vectors, so
+    it names no combination, where LAPACK raised for it and, in a batch's one call, for its whole chunk.  The
+    result says why (:func:`~.api.result_of`: the loss is not finite)."""
+    normal = np.asarray(normal)
+    ok = np.all(np.isfinite(normal), axis=(-2, -1))
+    if ok.all():
+        return np.linalg.eigh(normal)
+    unit = np.broadcast_to(np.eye(normal.shape[-1]), normal.shape)
+    ev, vec = np.linalg.eigh(np.where(ok[..., None, None], normal, unit))
+    return np.where(ok[..., None], ev, np.nan), vec
+
+
 def identifiability_warnings(labels, s: dict, corr: np.ndarray, eig=None) -> list[str]:
     """Words for the parameters the data cannot determine, and for strong correlations.
 
     ``eig``: the eigen-decomposition (values, vectors) of ``s["normal"]`` where the caller took it already (a
     batch takes all of a chunk's in one call)."""
+    if not np.all(np.isfinite(np.asarray(s["normal"]))):
+        return []  # not a question of the data's design: the loss is not finite (result_of says so)
     out = []
     col_ok = np.asarray(s["col_ok"])
     bad = [lab for lab, ok in zip(labels, col_ok) if not ok]
     if bad:
         out.append(f"not identifiable from these samples (the data do not depend on them): {', '.join(bad)}")
-    ev, vec = np.linalg.eigh(np.asarray(s["normal"])) if eig is None else eig
+    ev, vec = eigen(s["normal"]) if eig is None else eig
     for k in np.flatnonzero(ev < CONDITION * max(ev.max(initial=0.0), 1e-300)):
         names = [lab for lab, v in zip(labels, vec[:, k]) if abs(v) > 0.2 and lab not in bad]
         if len(names) > 1:
