@@ -250,7 +250,7 @@ def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: 
     """Fit every sample file of ``src`` into the folder ``out`` (see the module docstring)."""
     names = sample_files(src)
     if not names:
-        raise BrdfError(f"{src}: no sample files (.csv, .binary, .astm, .txt) in this folder")
+        raise BrdfError(f"{src}: no sample files (.csv, .tsv, .binary, .astm, .txt) in this folder")
     os.makedirs(out, exist_ok=True)
     digest_opts = options.digest()
     report = Report()

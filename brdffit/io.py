@@ -18,7 +18,9 @@ CSV (the format of ``brdffit fit`` and ``brdffit generate``)
     ``r, g, b`` or wavelengths, in the order of the channels of per-channel
     parameters); optional standard deviations ``sigma`` (every channel) or
     ``sigma_<column>`` (one per value column; names starting with ``sigma``
-    are reserved for these).  Lines starting with ``#`` are comments.
+    are reserved for these).  Lines starting with ``#`` are comments.  Cells
+    are separated by commas, tabs (``.tsv`` as well), semicolons or blanks, and
+    may be enclosed in double quotes.
 MERL binary (``.binary``)
     Matusik, Pfister, Brand, McMillan 2003, "A data-driven reflectance
     model", SIGGRAPH; laid out as the reference reader ``BRDFRead.cpp`` reads
@@ -105,7 +107,10 @@ def _separator(header: str) -> str | None:
 
 
 def _cells(text: str, sep: str | None) -> list[str]:
-    return [c.strip() for c in (text.split(sep) if sep else text.split())]
+    """The cells of a row, each without its blanks and one pair of enclosing double quotes (spreadsheets and
+    pandas' QUOTE_ALL quote every cell)."""
+    cells = [c.strip() for c in (text.split(sep) if sep else text.split())]
+    return [c[1:-1].strip() if len(c) > 1 and c[0] == c[-1] == '"' else c for c in cells]
 
 
 def _data_lines(body: str, first_line: int):
@@ -122,7 +127,7 @@ def _load_fast(source, skiprows: int, ncols: int, sep: str | None = ",") -> np.n
         warnings.simplefilter("ignore")  # numpy warns of an empty table; the careful pass names it
         try:
             arr = np.loadtxt(source, delimiter=sep, comments="#", ndmin=2, dtype=np.float64, skiprows=skiprows,
-                             encoding="utf-8-sig")
+                             encoding="utf-8-sig", quotechar='"')
         except (ValueError, UnicodeDecodeError):
             return None
     return arr if arr.shape[0] and arr.shape[1] == ncols else None
@@ -337,7 +342,7 @@ def read_csv(path, radians: bool = False, channels=None) -> SampleSet:
     name = os.fspath(path)
     header, line = _csv_header(path, name)
     sep = _separator(header)
-    names = [c.strip('"').strip() for c in _cells(header, sep)]
+    names = _cells(header, sep)
     if all(_is_number(c) for c in names):
         raise BrdfError(f"{name}, line {line}: the first row holds numbers, not column names "
                         f"(expected a header such as {', '.join(ANGLES)}, value)")
@@ -466,11 +471,11 @@ def read_astm(path, radians: bool = True, channels=None) -> SampleSet:
 
 
 # --- any format ------------------------------------------------------------------
-FORMATS = {".csv": "csv", ".binary": "merl", ".astm": "astm", ".txt": "astm"}
+FORMATS = {".csv": "csv", ".tsv": "csv", ".binary": "merl", ".astm": "astm", ".txt": "astm"}
 
 
 def load_samples(path, radians: bool | None = None, positions: str = "centre", channels=None) -> SampleSet:
-    """Read a sample file, choosing the reader by extension (.csv, .binary, .astm or .txt).
+    """Read a sample file, choosing the reader by extension (.csv or .tsv, .binary, .astm or .txt).
 
     ``radians`` says the angles of a text file are in radians (default: no for
     CSV, yes for ASTM); ``positions`` is the MERL bin position, "centre" or

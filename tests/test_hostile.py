@@ -268,6 +268,37 @@ def test_other_separators_and_upper_case_headers(tmp_path, sep):
     assert s.n == 1 and s.values[0, 0] == 0.3
 
 
+@pytest.mark.parametrize("sep", [",", ";", "\t", " "])
+def test_quoted_cells_are_read_as_their_numbers(tmp_path, sep):
+    # spreadsheets and pandas' QUOTE_ALL write every cell in double quotes: the header's quotes were stripped, a
+    # quoted number was "not a number"
+    q = lambda cells: sep.join(f'"{c}"' for c in cells)  # noqa: E731
+    p = tmp_path / "s.csv"
+    p.write_text(q(["theta_i", "phi_i", "theta_o", "phi_o", "value", "sigma"]) + "\n"
+                 + q(["10", "0", "20", "180", "0.3", "1e-2"]) + "\n" + q(["30", "0", "40", "180", "0.25", "1e-2"])
+                 + "\n")
+    s = io.load_samples(p)
+    np.testing.assert_array_equal(s.values[:, 0], [0.3, 0.25])
+    np.testing.assert_array_equal(s.sigma[:, 0], [1e-2, 1e-2])
+
+
+def test_a_quoted_cell_that_is_not_a_number_is_named(tmp_path):
+    p = tmp_path / "s.csv"
+    p.write_text('theta_i,phi_i,theta_o,phi_o,value\n"10","0","20","180","abc"\n')
+    with pytest.raises(BrdfError, match="line 2, column 'value'"):
+        io.load_samples(p)
+
+
+def test_tab_separated_files_by_their_own_extension(tmp_path):
+    # .tsv, the usual name of a tab-separated table, was an "unknown sample format"
+    p = tmp_path / "s.tsv"
+    p.write_text("theta_i\tphi_i\ttheta_o\tphi_o\tvalue\n10\t0\t20\t180\t0.3\n")
+    s = io.load_samples(p)
+    assert s.n == 1 and s.values[0, 0] == 0.3 and s.provenance["format"] == "csv"
+    from brdffit import folder
+    assert folder.sample_files(str(tmp_path)) == ["s.tsv"]
+
+
 def test_decimal_commas_are_named(tmp_path):
     p = tmp_path / "s.csv"
     p.write_text("theta_i;phi_i;theta_o;phi_o;value\n10;0;20;180;0,3\n")
