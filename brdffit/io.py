@@ -208,6 +208,9 @@ def _columns(name: str, names: list[str], line: int, aliases=None, channels=None
             if len(hit) != 1:
                 raise BrdfError(f"{name}, line {line}: no value column '{c}' (the columns that can be values: "
                                 f"{', '.join(names[k] for k in candidates) or 'none'})")
+            if hit[0] in values:  # the same values twice would count as two channels: every sum doubled
+                raise BrdfError(f"{name}: value column '{names[hit[0]]}' is asked for twice (channels "
+                                f"{', '.join(want)})")
             values.append(hit[0])
         ignored = [names[k] for k in candidates if k not in values]
     else:

@@ -299,6 +299,16 @@ def test_tab_separated_files_by_their_own_extension(tmp_path):
     assert folder.sample_files(str(tmp_path)) == ["s.tsv"]
 
 
+@pytest.mark.parametrize("channels", [["r", "r"], ["r", "R"]])
+def test_a_channel_asked_for_twice_is_refused(tmp_path, channels):
+    # --channels r,r read the column r twice, as two channels: a fit of the same values counted twice (its errors
+    # too small by sqrt 2), with no word
+    p = tmp_path / "s.csv"
+    p.write_text("theta_i,phi_i,theta_o,phi_o,r,g\n10,0,20,180,0.3,0.2\n")
+    with pytest.raises(BrdfError, match="value column 'r' is asked for twice"):
+        io.load_samples(p, channels=channels)
+
+
 def test_decimal_commas_are_named(tmp_path):
     p = tmp_path / "s.csv"
     p.write_text("theta_i;phi_i;theta_o;phi_o;value\n10;0;20;180;0,3\n")
