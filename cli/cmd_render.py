@@ -137,6 +137,7 @@ def run(args):
 
     from brdffit.errors import BrdfError
     from brdffit.render import Camera, Comparison, Needs, Renderer, gbuffer_images, write_png
+    from brdffit.render.image import check_exposure
     from brdffit.render.shade import check_colour
 
     from .common import output_file
@@ -149,8 +150,7 @@ def run(args):
         raise BrdfError("--exr-half needs --exr OUT.exr")
     if args.gbuffer and os.path.exists(args.gbuffer) and not os.path.isdir(args.gbuffer):
         raise BrdfError(f"--gbuffer '{args.gbuffer}': exists and is not a folder")
-    if not math.isfinite(args.exposure):
-        raise BrdfError(f"--exposure {args.exposure}: must be finite")
+    check_exposure(args.exposure, "--exposure")
     lights = [parse_light(t) for t in args.light] or None
     ambient = check_colour(_numbers(args.ambient, "--ambient", (1, 3)), "--ambient")
     background = check_colour(_numbers(args.background, "--background", (1, 3)), "--background")

@@ -64,6 +64,15 @@ def test_render_refuses_a_size_beyond_its_memory_limit(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("stops", ["1e9", "-2000", "nan"])
+def test_render_refuses_an_exposure_beyond_its_range_before_rendering(tmp_path, stops):
+    # --exposure 1e9 rendered the whole image, then 2.0 ** 1e9 raised OverflowError: a traceback, exit 1
+    out = tmp_path / "r.png"
+    r = run_cli("render", "--model", "lambert", "--size", "8,8", "--exposure", stops, "-o", out)
+    _one_line_error(r, "--exposure", "[-64, 64] stops")
+    assert not out.exists()
+
+
 def test_library_limits_name_the_option():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(ResourceError, match="lower starts"):

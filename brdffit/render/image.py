@@ -62,11 +62,22 @@ def check_tone(tone: str) -> str:
     return tone
 
 
+#: the exposure's range in stops: 2^64 is 1.8e19 (a float32 scale with room to spare), and beyond 2^1024 a float
+#: overflowed (--exposure 1e9: an OverflowError after the whole render)
+MAX_EXPOSURE = 64.0
+
+
+def check_exposure(exposure: float, what: str = "exposure") -> float:
+    """``exposure`` in stops, finite and within +-:data:`MAX_EXPOSURE`, or a one-line :class:`BrdfError`."""
+    if not (np.isfinite(exposure) and abs(exposure) <= MAX_EXPOSURE):
+        raise BrdfError(f"{what} {exposure:g}: must lie in [-{MAX_EXPOSURE:g}, {MAX_EXPOSURE:g}] stops")
+    return float(exposure)
+
+
 def tonemap(planes, exposure: float = 0.0, tone: str = "reinhard") -> np.ndarray:
     """Linear radiance (three [H, W] planes, or [H, W, 3]) to sRGB uint8 [H, W, 3]."""
     check_tone(tone)
-    if not np.isfinite(exposure):
-        raise BrdfError(f"exposure {exposure}: must be finite")
+    check_exposure(exposure)
     if not isinstance(planes, (tuple, list)):
         a = np.asarray(planes, np.float32)
         planes = tuple(a[..., k] for k in range(3))
