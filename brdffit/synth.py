@@ -54,19 +54,28 @@ def _dirs(theta_deg, phi_deg) -> np.ndarray:
     return to_dirs(np.radians(theta_deg), np.radians(phi_deg))
 
 
-def _grid(step, stop, what, start=0.0) -> np.ndarray:
-    """start, start + step, ... up to stop (inclusive)."""
+def _grid_size(step, stop, what, start=0.0) -> int:
+    """How many points :func:`_grid` makes, counted without making them (a step of 1e-9 degrees asks for 10^11)."""
     if not (step > 0 and math.isfinite(step)):
         raise BrdfError(f"geometry option {what}_step = {step}: must be positive")
     if not 0 <= stop < 90:
         raise BrdfError(f"geometry option {what}_max = {stop}: must lie in [0, 90) degrees")
-    return start + step * np.arange(int(math.floor((stop - start) / step + 1e-9)) + 1)
+    return int(math.floor((stop - start) / step + 1e-9)) + 1
+
+
+def _grid(step, stop, what, start=0.0) -> np.ndarray:
+    """start, start + step, ... up to stop (inclusive)."""
+    return start + step * np.arange(_grid_size(step, stop, what, start))
+
+
+def _azimuth_count(step, what) -> int:
+    if not (0 < step <= 360):
+        raise BrdfError(f"geometry option {what}_step = {step}: must lie in (0, 360] degrees")
+    return int(math.ceil(360.0 / step - 1e-9))
 
 
 def _azimuths(step, what) -> np.ndarray:
-    if not (0 < step <= 360):
-        raise BrdfError(f"geometry option {what}_step = {step}: must lie in (0, 360] degrees")
-    return step * np.arange(int(math.ceil(360.0 / step - 1e-9)))
+    return step * np.arange(_azimuth_count(step, what))
 
 
 def inplane(rng=None, *, theta_i_step=15.0, theta_i_max=75.0, theta_o_step=2.5, theta_o_max=85.0):
@@ -139,12 +148,12 @@ def _count(geometry: str, opts: Mapping) -> int:
         return int(opts["n"])
     if geometry == "merl":
         return int(np.prod([len(range(0, n, opts["subsample"])) for n in bio.MERL_SHAPE]))
-    ti = _grid(opts["theta_i_step"], opts["theta_i_max"], "theta_i")
-    to = _grid(opts["theta_o_step"], opts["theta_o_max"], "theta_o")
+    ti = _grid_size(opts["theta_i_step"], opts["theta_i_max"], "theta_i")
+    to = _grid_size(opts["theta_o_step"], opts["theta_o_max"], "theta_o")
     if geometry == "inplane":
-        return len(ti) * (2 * len(to) - 1)
-    n_phi_i = 1 if opts["phi_i_step"] == 0 else len(_azimuths(opts["phi_i_step"], "phi_i"))
-    return len(ti) * n_phi_i * (1 + len(to) * len(_azimuths(opts["phi_o_step"], "phi_o")))
+        return ti * (2 * to - 1)
+    n_phi_i = 1 if opts["phi_i_step"] == 0 else _azimuth_count(opts["phi_i_step"], "phi_i")
+    return ti * n_phi_i * (1 + to * _azimuth_count(opts["phi_o_step"], "phi_o"))
 
 
 def geometry_options(geometry: str, options: Mapping) -> dict:

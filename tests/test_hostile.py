@@ -50,6 +50,15 @@ def test_generate_refuses_what_would_exhaust_memory(tmp_path):
     assert not out.exists()
 
 
+def test_generate_counts_a_fine_grid_before_making_it(tmp_path):
+    # the count of a grid's samples made the grid itself first: a step of 1e-9 degrees asked numpy for 559 GiB
+    # (MemoryError, a traceback) before the memory estimate was taken
+    out = tmp_path / "fine.csv"
+    r = run_cli("generate", "--model", "ggx", "--geometry", "gonio", "--theta-i-step", "1e-9", "-o", out)
+    _one_line_error(r, "would need about", "GB")
+    assert not out.exists()
+
+
 def test_fit_refuses_a_multistart_that_would_exhaust_memory(tmp_path):
     out = tmp_path / "fit.json"
     r = run_cli("fit", RED, "--starts", "100000", "-o", out)
