@@ -322,7 +322,8 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
         return np.asarray(model.eval(p, a, b), np.float64).reshape(len(a), n_ch)
 
     f = f_at(wi, wo)
-    var = (noise.gain * f) ** 2 + noise.floor**2 + noise.shot * np.maximum(f, 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # checked below: values and sigmas must be finite
+        var = (noise.gain * f) ** 2 + np.float64(noise.floor) ** 2 + noise.shot * np.maximum(f, 0.0)
     f_meas = f
     if noise.jitter > 0:
         j = math.radians(noise.jitter)
@@ -330,7 +331,8 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
         f_meas = f_at(_turn(wi, *_tangents(wi), a[0], a[1]), _turn(wo, *_tangents(wo), a[2], a[3]))
         var = var + _jitter_variance(f_at, wi, wo, j)
     z = rng.standard_normal((3, *f.shape))
-    y = f_meas * (1.0 + noise.gain * z[0]) + noise.floor * z[1] + np.sqrt(noise.shot * np.maximum(f_meas, 0.0)) * z[2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        y = f_meas * (1.0 + noise.gain * z[0]) + noise.floor * z[1] + np.sqrt(noise.shot * np.maximum(f_meas, 0.0)) * z[2]
 
     outlier_rows = np.zeros(0, np.int64)
     if noise.outliers > 0:
@@ -341,8 +343,13 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
     y = np.minimum(y, noise.saturation)
 
     sigma = None
+    with np.errstate(over="ignore", invalid="ignore"):
+        sigma = np.sqrt(var) if noise.noisy else None
+    if not (np.all(np.isfinite(y)) and (sigma is None or np.all(np.isfinite(sigma)))):
+        # the file would hold values or sigmas that no reader accepts (gain 1e300: sigma^2 overflows)
+        settings = ", ".join(f"{k} {v:g}" for k, v in noise.to_json().items() if isinstance(v, (int, float)) and v)
+        raise BrdfError(f"the noise settings ({settings}) make values or sigmas that are not finite numbers")
     if noise.noisy:
-        sigma = np.sqrt(var)
         zero = int(np.count_nonzero(sigma == 0))
         if zero:
             raise BrdfError(f"the noise model gives sigma 0 at {zero} sample values (where the BRDF is flat or 0): "

@@ -59,6 +59,15 @@ def test_generate_counts_a_fine_grid_before_making_it(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("setting", [["--gain", "1e300"], ["--floor", "1e200"], ["--shot", "1e308"]])
+def test_generate_refuses_noise_that_overflows(tmp_path, setting):
+    # gain 1e300 wrote sigma = inf (and a numpy warning): a file that brdffit's own reader refuses
+    out = tmp_path / "s.csv"
+    r = run_cli("generate", "--model", "cook_torrance", "-o", out, *setting)
+    _one_line_error(r, "noise settings", setting[0][2:], "not finite")
+    assert not out.exists()
+
+
 def test_fit_refuses_a_multistart_that_would_exhaust_memory(tmp_path):
     out = tmp_path / "fit.json"
     r = run_cli("fit", RED, "--starts", "100000", "-o", out)
