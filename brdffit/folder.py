@@ -245,9 +245,31 @@ def fit_files(src: str, names: Sequence[str], out: str, options: Options, chunk:
     return rows
 
 
+def check_options(options: Options) -> None:
+    """The fit and MCMC options, checked before any file is read (each bad one was a failure of every file, named
+    by its library name, ``starts must be at least 1``, rather than one error naming the option)."""
+    from .fitting.api import _check_options
+    from .models import get_model
+    from .resources import limit
+
+    f = dict(options.fit)
+    _check_options(f.get("optimizer", "auto"), f.get("loss", "wls"), f.get("starts", 1), f.get("max_steps", 200),
+                   f.get("seed", 0), f.get("loss_scale"))
+    limit(f.get("max_memory"))
+    models = [get_model(m) for m in options.models]
+    if options.mcmc is not None:
+        from .mcmc import check_options as mcmc_options
+
+        m = dict(options.mcmc)
+        for model in models:  # one channel here: each file's own count is checked again before it is sampled
+            mcmc_options(m.get("walkers"), m.get("steps"), model, m.get("likelihood", "gaussian"), m.get("priors", ()),
+                         noise_scale=m.get("noise_scale", False), seed=m.get("seed", 0))
+
+
 def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: bool = True, resume: bool = True,
                executor=None) -> Report:
     """Fit every sample file of ``src`` into the folder ``out`` (see the module docstring)."""
+    check_options(options)
     names = sample_files(src)
     if not names:
         raise BrdfError(f"{src}: no sample files (.csv, .tsv, .binary, .astm, .txt) in this folder")

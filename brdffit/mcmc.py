@@ -77,7 +77,7 @@ def _check_walkers(walkers, n_dim, what):
 
 
 def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_channels: int = 1,
-                  noise_scale: bool = False) -> None:
+                  noise_scale: bool = False, seed=0) -> None:
     """Validate MCMC options before any work; raises :class:`BrdfError` with one-line messages.
 
     The walkers are counted against the parameters sampled: those of the
@@ -90,6 +90,8 @@ def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_cha
                                    f"{', noise scale' if noise_scale else ''})")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps <= 0):
         raise OptionError("steps", f"{{option}} must be positive (a whole number), not {steps!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:  # numpy's seeds are >= 0
+        raise OptionError("seed", f"{{option}} must be at least 0 (a whole number), not {seed!r}")
     if likelihood not in LIKELIHOODS:
         raise OptionError("likelihood", f"unknown likelihood '{likelihood}' (known: {', '.join(LIKELIHOODS)})")
     pri = priors if isinstance(priors, dict) else parse_priors(priors)
@@ -376,7 +378,7 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
 
     model = get_model(fit_result.model)
     priors = parse_priors(priors) if not isinstance(priors, dict) else priors
-    check_options(walkers, steps, model, likelihood, priors, samples.n_channels, noise_scale)
+    check_options(walkers, steps, model, likelihood, priors, samples.n_channels, noise_scale, seed)
     prob = _Problem(samples, fit_result, noise_scale, likelihood, priors)
     walkers = walkers or default_walkers(prob.n_dim)
     check(fit_bytes(bucket(samples.n) * samples.n_channels, 1, walkers) + 8 * walkers * prob.n_dim *

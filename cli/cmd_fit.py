@@ -156,11 +156,12 @@ def run(args):
     if args.mcmc:
         from brdffit import mcmc
 
-        mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior)
+        mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior,
+                           seed=args.seed)
     samples = io.load_samples(args.file, **read_options(args))
     if args.mcmc:
         mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior,
-                           samples.n_channels, args.noise_scale)
+                           samples.n_channels, args.noise_scale, args.seed)
     kw = _options(args)
     fits = fitting.compare(samples, models, **kw) if len(models) > 1 else [fitting.fit(samples, models[0], **kw)]
     for r in fits:

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,6 +98,48 @@ def test_library_limits_name_the_option():
         fitting.fit(s, "lambert", starts=50, max_memory="1M")
     with pytest.raises(BrdfError, match="max_memory 'lots'"):
         fitting.fit(s, "lambert", max_memory="lots")
+
+
+@pytest.mark.parametrize("args, needles", [
+    # a robust loss's scale of 0 gave loss nan, of -1 or nan a fit that said "converged" with no word
+    (["--loss", "huber", "--loss-scale", "0"], ["--loss-scale 0", "positive"]),
+    (["--loss", "huber", "--loss-scale", "-1"], ["--loss-scale -1", "positive"]),
+    (["--loss", "cauchy", "--loss-scale", "nan"], ["--loss-scale nan", "positive"]),
+    # a negative seed raised numpy's ValueError (a traceback) once the seed was used: with --starts or --mcmc
+    (["--seed", "-5", "--starts", "8"], ["--seed", "at least 0"]),
+    (["--seed", "-5", "--mcmc", "--steps", "20"], ["--seed", "at least 0"]),
+])
+def test_fit_options_outside_their_domain_are_named(tmp_path, args, needles):
+    out = tmp_path / "fit.json"
+    r = run_cli("fit", RED, "-o", out, *args)
+    _one_line_error(r, *needles)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, needle", [(["--starts", "0"], "--starts"), (["--seed", "-1"], "--seed"),
+                                          (["--loss", "huber", "--loss-scale", "0"], "--loss-scale")])
+def test_folder_options_are_checked_before_any_file(tmp_path, args, needle):
+    # a folder's bad option failed every file, each named in the summary by the option's library name
+    # ("starts must be at least 1"), exit 1, an output folder of errors
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "a.csv").write_bytes(Path(RED).read_bytes())
+    out = tmp_path / "out"
+    r = run_cli("fit", src, "-o", out, *args)
+    _one_line_error(r, needle)
+    assert not out.exists()
+
+
+def test_library_checks_seed_and_loss_scale():
+    s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
+    with pytest.raises(BrdfError, match="loss_scale"):
+        fitting.fit(s, "lambert", loss="huber", loss_scale=0.0)
+    with pytest.raises(BrdfError, match="seed"):
+        fitting.fit_batch([s], "lambert", seed=-1)
+    r = fitting.fit(s, "lambert")
+    from brdffit import mcmc
+    with pytest.raises(BrdfError, match="seed"):
+        mcmc.sample(s, r, steps=10, seed=-1, progress=False)
 
 
 # --- data never silently changed -----------------------------------------------------------------------

@@ -49,12 +49,30 @@ def whole(option: str, value, least: int = 1) -> int:
     return int(value)
 
 
-def _check_options(optimizer: str, loss: str, starts, max_steps) -> None:
+def _check_options(optimizer: str, loss: str, starts, max_steps, seed=0, loss_scale=None) -> None:
     check_loss(loss)
     if optimizer not in OPTIMIZERS:
         raise OptionError("optimizer", f"unknown optimizer '{optimizer}' (known: {', '.join(OPTIMIZERS)})")
     whole("starts", starts)
     whole("max_steps", max_steps)
+    whole("seed", seed, least=0)
+    check_loss_scale(loss_scale)
+
+
+def check_loss_scale(loss_scale) -> float | None:
+    """A robust loss's scale: None (the default) or a positive finite number (0 gave loss nan; -1 and nan a fit
+    that said converged)."""
+    if loss_scale is None:
+        return None
+    try:
+        value = float(loss_scale)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise OptionError("loss_scale", f"{{option}} {loss_scale:g} must be a positive finite number"
+                          if isinstance(loss_scale, (int, float)) else
+                          f"{{option}} {loss_scale!r} must be a positive finite number")
+    return value
 
 
 def check_memory(spec: Spec, n_samples: int, starts: int, sets: int, max_memory=None) -> None:
@@ -169,7 +187,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     beyond ``max_memory`` (bytes or ``"4G"``).
     """
     model = get_model(model)
-    _check_options(optimizer, loss, starts, max_steps)
+    _check_options(optimizer, loss, starts, max_steps, seed, loss_scale)
     if search_mode not in SEARCHES:
         raise OptionError("search_mode", f"unknown search '{search_mode}' (known: {', '.join(SEARCHES)})")
     check_enough_samples(samples, model)

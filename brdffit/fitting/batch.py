@@ -214,7 +214,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     model = get_model(model)
     if not sets:
         return []
-    _check_options("auto", loss, starts, max_steps)
+    _check_options("auto", loss, starts, max_steps, seed, loss_scale)
     reuse_freed_memory()
     whole("chunk", chunk)
     for s in sets:
