@@ -22,8 +22,6 @@ def run(args):
 
     if args.kind not in plots.KINDS:
         raise BrdfError(f"unknown plot kind '{args.kind}' (known: {', '.join(plots.KINDS)})")
-    if args.draws < 1:
-        raise BrdfError(f"--draws must be at least 1, not {args.draws}")
     output_file(args.output, (".png",), "-o")
     out = plots.plot(args.fit, args.kind, args.output, samples_path=args.samples, draws=args.draws, seed=args.seed)
     print(f"wrote {out}")

@@ -130,6 +130,18 @@ def test_folder_options_are_checked_before_any_file(tmp_path, args, needle):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("args, needle", [(["--seed", "-1"], "--seed must be at least 0"),
+                                          (["--draws", "0"], "--draws must be at least 1")])
+def test_plot_options_are_named(tmp_path, args, needle):
+    # plot --seed -1 raised numpy's ValueError (a traceback, exit 1)
+    fit = tmp_path / "fit.json"
+    assert run_cli("fit", RED, "-o", fit).returncode == 0
+    out = tmp_path / "p.png"
+    r = run_cli("plot", fit, "-o", out, *args)
+    _one_line_error(r, needle)
+    assert not out.exists()
+
+
 def test_library_checks_seed_and_loss_scale():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(BrdfError, match="loss_scale"):
