@@ -30,8 +30,14 @@ from __future__ import annotations
 from typing import Callable, Sequence
 
 
-def local_cluster(workers: int):
-    """A Dask client on a local cluster of ``workers`` processes of one thread each."""
+def local_cluster(workers: int, max_memory=None):
+    """A Dask client on a local cluster of ``workers`` processes of one thread each; their memory is estimated
+    first (:func:`~brdffit.resources.worker_bytes`: 1,000 workers started for minutes and then failed)."""
+    from .fitting.api import whole
+    from .resources import check, worker_bytes
+
+    whole("workers", workers)
+    check(worker_bytes(workers), f"a local cluster of {workers:,} worker processes", "workers", max_memory)
     from distributed import Client, LocalCluster
 
     # one worker per core: its batches run their compiled calls in one thread (not one per core each)

@@ -269,6 +269,9 @@ def check_options(options: Options) -> None:
 def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: bool = True, resume: bool = True,
                executor=None) -> Report:
     """Fit every sample file of ``src`` into the folder ``out`` (see the module docstring)."""
+    from .fitting.api import whole
+
+    whole("chunk", chunk)  # 0 and -3 ran, as chunks of one
     check_options(options)
     names = sample_files(src)
     if not names:

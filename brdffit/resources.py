@@ -34,6 +34,9 @@ GENERATE_BYTES_PER_VALUE = 250
 RENDER_BYTES_PER_PIXEL = 100
 #: what the interpreter, JAX and the compiled code take before any data (measured 0.3-0.45 GB)
 BASE = 600 << 20
+#: what one worker process of a local Dask cluster takes: a process that imported brdffit and fitted a batch
+#: peaked at 278 MB, and Dask's own worker and nanny processes come beside it
+WORKER_BYTES = 400 << 20
 #: share of the available memory a command may plan to use
 SHARE = 0.8
 
@@ -117,6 +120,12 @@ def check(need: int, what: str, option: str | None, max_memory=None) -> int:
         raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(allowed)}){hint}",
                             option)
     return need
+
+
+def worker_bytes(workers: int) -> int:
+    """A local cluster's worker processes (:func:`brdffit.distributed.local_cluster`): each imports JAX and
+    brdffit and compiles its chunks, :data:`WORKER_BYTES` apiece."""
+    return workers * WORKER_BYTES
 
 
 def fit_bytes(n_values: int, n_params: int, starts: int, batch: int = 1) -> int:

@@ -224,7 +224,5 @@ def _executor(args):
     if args.scheduler:
         return distributed.connect(args.scheduler)
     if args.workers is not None:
-        if args.workers < 1:
-            raise BrdfError(f"--workers must be at least 1, not {args.workers}")
-        return distributed.local_cluster(args.workers)
+        return distributed.local_cluster(args.workers, args.max_memory)
     return None

@@ -117,7 +117,11 @@ def test_fit_options_outside_their_domain_are_named(tmp_path, args, needles):
 
 
 @pytest.mark.parametrize("args, needle", [(["--starts", "0"], "--starts"), (["--seed", "-1"], "--seed"),
-                                          (["--loss", "huber", "--loss-scale", "0"], "--loss-scale")])
+                                          (["--loss", "huber", "--loss-scale", "0"], "--loss-scale"),
+                                          # ran as chunks of one
+                                          (["--chunk", "0"], "--chunk must be at least 1"),
+                                          # 1,000 workers started for minutes, then failed (EOFError)
+                                          (["--workers", "8", "--max-memory", "1G"], "lower --workers")])
 def test_folder_options_are_checked_before_any_file(tmp_path, args, needle):
     # a folder's bad option failed every file, each named in the summary by the option's library name
     # ("starts must be at least 1"), exit 1, an output folder of errors
