@@ -35,6 +35,7 @@ import numpy as np
 from ._deferred import jax, jnp
 from .aot import cached
 from .errors import BrdfError, OptionError
+from .fitting.api import whole
 from .fitting.problem import Spec, predict, prepare_data, residuals
 from .models import Model, get_model, is_builtin
 from .params import Layout
@@ -90,8 +91,7 @@ def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_cha
                                    f"{', noise scale' if noise_scale else ''})")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps <= 0):
         raise OptionError("steps", f"{{option}} must be positive (a whole number), not {steps!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:  # numpy's seeds are >= 0
-        raise OptionError("seed", f"{{option}} must be at least 0 (a whole number), not {seed!r}")
+    whole("seed", seed, least=0)  # numpy's seeds are >= 0
     if likelihood not in LIKELIHOODS:
         raise OptionError("likelihood", f"unknown likelihood '{likelihood}' (known: {', '.join(LIKELIHOODS)})")
     pri = priors if isinstance(priors, dict) else parse_priors(priors)

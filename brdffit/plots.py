@@ -15,7 +15,7 @@ import numpy as np
 
 from .angles import inplane
 from .atomic import atomic_path
-from .errors import BrdfError, OptionError
+from .errors import BrdfError
 from .results import Chain, FitEntry, load_fit
 
 KINDS = {"corner": "corner plot of the posterior (needs --mcmc)",
@@ -169,9 +169,10 @@ def plot(fit_path, kind, out, samples_path=None, draws=100, seed=0):
     """Draw plot ``kind`` of the fit file ``fit_path`` to ``out``; returns the path written."""
     if kind not in KINDS:
         raise BrdfError(f"unknown plot kind '{kind}' (known: {', '.join(KINDS)})")
-    for name, value, least in (("draws", draws, 1), ("seed", seed, 0)):  # numpy's seeds are >= 0
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-            raise OptionError(name, f"{{option}} must be at least {least} (a whole number), not {value!r}")
+    from .fitting.api import whole
+
+    whole("draws", draws)
+    whole("seed", seed, least=0)  # numpy's seeds are >= 0
     ff = load_fit(fit_path)
     if kind == "corner":
         chain = ff.chain()
