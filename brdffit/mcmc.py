@@ -257,7 +257,8 @@ def _summary(layout: Layout, flat: np.ndarray, noise_scale: bool) -> dict:
 def _diagnostics(sampler, steps):
     import emcee
 
-    tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a chain of one step, or one that never moved: 0 / 0
+        tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
     tmax = float(np.nanmax(tau)) if np.isfinite(tau).any() else math.inf
     tmin = float(np.nanmin(tau)) if np.isfinite(tau).any() else 1.0
     long_enough = bool(math.isfinite(tmax) and steps >= 50 * tmax)
@@ -351,7 +352,8 @@ def _run(sampler, p0, steps, progress):
                 stop.deliver()
             it = sampler.iteration
             if steps is None and it % CHECK_EVERY == 0:
-                tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
+                with np.errstate(invalid="ignore", divide="ignore"):  # a chain that never moved: 0 / 0
+                    tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
                 if np.all(np.isfinite(tau)) and it >= 50 * tau.max() and np.all(np.abs(old_tau - tau) < 0.01 * tau):
                     break
                 old_tau = tau
@@ -381,9 +383,12 @@ def sample(samples, fit_result, walkers=None, steps=None, seed=0, noise_scale=Fa
     check_options(walkers, steps, model, likelihood, priors, samples.n_channels, noise_scale, seed)
     prob = _Problem(samples, fit_result, noise_scale, likelihood, priors)
     walkers = walkers or default_walkers(prob.n_dim)
-    check(fit_bytes(bucket(samples.n) * samples.n_channels, 1, walkers) + 8 * walkers * prob.n_dim *
-          (MAX_STEPS if steps is None else steps) * 2, f"MCMC with {walkers} walkers on {samples.n:,} samples",
-          "walkers", max_memory)
+    fit_part = fit_bytes(bucket(samples.n) * samples.n_channels, 1, walkers)
+    chain_part = 8 * walkers * prob.n_dim * (MAX_STEPS if steps is None else steps) * 2
+    # the option to lower: the chain's length where the chain (walkers x steps) is most of it
+    check(fit_part + chain_part, f"MCMC with {walkers:,} walkers" + (f" x {steps:,} steps" if steps else "") +
+          f" on {samples.n:,} samples", "steps" if steps is not None and chain_part > fit_part else "walkers",
+          max_memory)
     rng = np.random.default_rng(seed)
     p0 = prob.initial_ball(walkers, rng)
     if not np.isfinite(prob(p0)).any():  # (emcee's first call, all walkers at once: the same executable)

@@ -121,6 +121,20 @@ def test_a_fit_whose_loss_is_not_finite_is_not_sampled(tmp_path):
     assert err.count("\n") == 0 and "MCMC cannot start" in err and "Traceback" not in err, err
 
 
+def test_mcmc_memory_names_the_option_to_lower_and_a_short_chain_is_quiet(tmp_path):
+    f = tmp_path / "s.csv"
+    synth.write_generated(f, *synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=50))
+    # the chain of 10^8 steps was most of the estimate, but the message said "lower --walkers"
+    p = run_cli("fit", f, "--model", "lambert", "--mcmc", "--steps", "100000000", "--max-memory", "8G")
+    assert p.returncode == 2 and "x 100,000,000 steps" in p.stderr and "lower --steps" in p.stderr, p.stderr
+    p = run_cli("fit", f, "--model", "lambert", "--mcmc", "--walkers", "1000000", "--steps", "10",
+                "--max-memory", "8G")
+    assert p.returncode == 2 and "1,000,000 walkers" in p.stderr and "lower --walkers" in p.stderr, p.stderr
+    # one step: emcee's autocorrelation estimate divided 0 by 0 and numpy's warning reached the user
+    p = run_cli("fit", f, "--model", "lambert", "--mcmc", "--steps", "1")
+    assert p.returncode == 0 and "invalid value" not in p.stderr, p.stderr
+
+
 def test_cli_bad_walkers(tmp_path):
     f = tmp_path / "s.csv"
     synth.write_generated(f, *synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=50))
