@@ -59,20 +59,17 @@ def _check_options(optimizer: str, loss: str, starts, max_steps, seed=0, loss_sc
     check_loss_scale(loss_scale)
 
 
-def check_loss_scale(loss_scale) -> float | None:
+def check_loss_scale(loss_scale) -> None:
     """A robust loss's scale: None (the default) or a positive finite number (0 gave loss nan; -1 and nan a fit
     that said converged)."""
     if loss_scale is None:
-        return None
+        return
     try:
-        value = float(loss_scale)
-    except (TypeError, ValueError):
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise OptionError("loss_scale", f"{{option}} {loss_scale:g} must be a positive finite number"
-                          if isinstance(loss_scale, (int, float)) else
-                          f"{{option}} {loss_scale!r} must be a positive finite number")
-    return value
+        ok = math.isfinite(loss_scale) and loss_scale > 0
+    except TypeError:
+        ok = False
+    if not ok:
+        raise OptionError("loss_scale", f"{{option}} {loss_scale!r} must be a positive finite number")
 
 
 def check_memory(spec: Spec, n_samples: int, starts: int, sets: int, max_memory=None) -> None:
