@@ -405,12 +405,17 @@ def test_cli_exports_and_reports(tmp_path):
     (["--format", "gltf", "-o", "m.xml"], "must end in .gltf"),
     (["--format", "arviz", "-o", "p.nc"], "no MCMC chain"),
     (["--format", "mitsuba", "-o", "nowhere/m.xml"], "does not exist"),
+    # MaterialX names: the whole rejected document was printed over many lines after the nearest-target fit,
+    # and an empty name was silently written as 'node1'
+    (["--format", "mtlx", "-o", "m.mtlx", "--name", 'a"b<c>&'], "--name 'a\"b<c>&': a MaterialX name"),
+    (["--format", "mtlx", "-o", "m.mtlx", "--name", ""], "--name '': a MaterialX name"),
 ])
 def test_cli_bad_input_one_line(tmp_path, args, needle):
     (tmp_path / "f.json").write_text(json.dumps({"model": "lambert", "params": {"albedo": 0.5}}))
     r = run_cli("export", tmp_path / "f.json", *args, cwd=tmp_path)
     assert r.returncode == 2 and needle in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not list(tmp_path.glob("m.*"))
 
 
 def test_both_spellings_of_the_entry_point(tmp_path):

@@ -263,6 +263,7 @@ def export(fit, format: str, out, *, samples=None, node: str = "open_pbr_surface
         from . import mtlx as mod
     if fmt == "mtlx":
         mod.check_node(node)
+        mod.check_name(name)
     mod.check_channels(entry)
     target = mod.target(entry, ff, samples)
     meta = target.metadata(entry, source)

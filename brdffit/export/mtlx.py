@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from ..atomic import write_text
-from ..errors import BrdfError
+from ..errors import BrdfError, OptionError
 from ..results import FitEntry
 from . import Target
 from . import gltf as _gltf
@@ -46,6 +46,18 @@ def check_node(node: str) -> str:
     if node not in NODES:
         raise BrdfError(f"unknown MaterialX shading model '{node}' (known: {', '.join(NODES)})")
     return node
+
+
+def check_name(name: str) -> str:
+    """A material name MaterialX keeps as given: letters, digits and ``_`` (and ``:``), not empty.  Checked
+    before any work: a bad one was rejected only after the nearest-target fit, by a validation message that
+    quoted the whole document, and an empty one was written as ``node1``."""
+    fixed = _mx().createValidName(name)
+    if not name or fixed != name:
+        hint = f" (for example '{fixed}')" if fixed.strip("_") else ""
+        said = f"{name!r}: a MaterialX name takes letters, digits and underscores and is not empty{hint}"
+        raise OptionError("name", "{option} " + said.replace("{", "{{").replace("}", "}}"))
+    return name
 
 
 def check_channels(entry: FitEntry) -> None:
@@ -148,5 +160,5 @@ def read(path) -> dict:
     return {"node": shader.getCategory(), "inputs": vals, "metadata": json.loads(mats[0].getDocString() or "{}")}
 
 
-__all__ = ["NODES", "check_channels", "check_node", "document", "libraries", "read", "shader_inputs", "target",
+__all__ = ["NODES", "check_channels", "check_name", "check_node", "document", "libraries", "read", "shader_inputs", "target",
            "validate", "write"]
