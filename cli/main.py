@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 #: subcommand -> module of this package defining ``add_parser(subparsers)`` and ``run(args)``
@@ -70,13 +71,35 @@ def _terminate(signum, frame):
     raise Terminated(128 + signum)
 
 
+#: a value that starts with '-' and is not a flag: a negative number or list of numbers (-1,0,3; -.5; -2e3)
+_NEGATIVE = re.compile(r"^-[0-9.][0-9.,eE+-]*$")
+
+
+def values_of_flags(argv: list[str]) -> list[str]:
+    """``--eye -1,0,3`` as ``--eye=-1,0,3`` (and ``-p -1`` as ``-p-1``): argparse reads a token that starts
+    with '-' and is not a plain negative number as a flag, so negative coordinates were "expected one
+    argument".  Nothing after ``--`` is touched."""
+    out: list[str] = []
+    for i, tok in enumerate(argv):
+        prev = out[-1] if out else ""
+        if "--" in argv[:i]:
+            out.append(tok)
+        elif _NEGATIVE.match(tok) and prev.startswith("--") and len(prev) > 2 and "=" not in prev:
+            out[-1] = f"{prev}={tok}"
+        elif _NEGATIVE.match(tok) and re.fullmatch(r"-[A-Za-z]", prev):
+            out[-1] = prev + tok
+        else:
+            out.append(tok)
+    return out
+
+
 def main(argv=None) -> int:
     import signal
 
     from .common import show_warnings
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(values_of_flags(list(sys.argv[1:] if argv is None else argv)))
     if args.command:
         show_warnings(args.command)
     try:

@@ -92,6 +92,40 @@ def test_render_refuses_an_exposure_beyond_its_range_before_rendering(tmp_path, 
     assert not out.exists()
 
 
+@pytest.mark.parametrize("make,needle", [
+    (lambda R: R.Camera(eye=(1e39, 0, 0)), "camera eye"),
+    (lambda R: R.Camera(target=(0, 0, -1e19)), "camera target"),
+    (lambda R: R.Transform(position=(1e39, 0, 0)), "object position"),
+    (lambda R: R.Transform(scale=1e39), "object scale"),
+    (lambda R: R.Transform(scale=1e-39), "object scale"),
+    (lambda R: R.PointLight(position=(1e39, 0, 0)), "light position"),
+    (lambda R: R.PointLight(intensity=1e39), "light intensity"),
+    (lambda R: R.DirectionalLight(colour=(1e39, 1, 1)), "light colour"),
+    (lambda R: R.shade.check_colour(1e39, "ambient"), "ambient"),
+    (lambda R: R.Mesh(np.array([[0, 0, 0], [1e39, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]])), "a vertex coordinate: 1e.39"),
+])
+def test_scene_numbers_beyond_the_float32_renderer_are_refused(make, needle):
+    """Each rendered an image of nothing (or of inf) after numpy's "overflow encountered in cast" warning, exit 0
+    (``--eye 1e39,0,0``, ``--scale 1e-39``, ``--light point:0,0,3:1e39``, ``--ambient 1e39``); an OBJ vertex of
+    1e39 gave that warning beside its error."""
+    import warnings
+
+    import brdffit.render as R
+    import brdffit.render.shade  # noqa: F401
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(BrdfError, match=needle):
+            make(R)
+
+
+def test_render_refuses_a_scene_number_beyond_float32_in_one_line(tmp_path):
+    out = tmp_path / "r.png"
+    r = run_cli("render", "--model", "lambert", "--size", "8,8", "--eye", "1e39,0,0", "-o", out)
+    _one_line_error(r, "camera eye", "1e+39")
+    assert not out.exists()
+
+
 def test_library_limits_name_the_option():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(ResourceError, match="lower starts"):

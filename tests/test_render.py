@@ -441,6 +441,19 @@ def test_cli_compare_sets_materials_side_by_side(tmp_path, fit_file, capsys):
     assert rc == 0, err
 
 
+def test_cli_takes_negative_coordinates_as_values(tmp_path, fit_file, capsys):
+    """``--eye -1,0.5,3`` was argparse's "expected one argument" (a token that starts with '-' and is not a plain
+    negative number is read as a flag): negative coordinates needed ``--eye=-1,0.5,3``."""
+    rc, out, err = cli_here(capsys, fit_file, "-o", tmp_path / "n.png", "--size", "16,16", "--eye", "-1,0.5,3",
+                            "--rotate", "-30,0,0", "--position", "-0.1,0,0", "--scale", "-1,1,1", "--target",
+                            "-.1,0,0")
+    assert rc == 0, err
+    from brdffit.cli.main import build_parser, values_of_flags
+
+    args = build_parser().parse_args(values_of_flags(["render", "-o", "x.png", "-p", "-1", "--eye", "-1,0,3", "--", "-2,0"]))
+    assert args.eye == "-1,0,3" and args.param == ["-1"] and args.fits == ["-2,0"]
+
+
 def test_cli_bad_input_is_one_line_exit_2_and_leaves_no_file(tmp_path, capsys):
     fit = tmp_path / "fit.json"
     fit.write_text(json.dumps({"model": "lambert", "params": {"albedo": 0.5}}))

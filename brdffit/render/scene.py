@@ -32,6 +32,19 @@ from ..atomic import write_text
 from ..errors import BrdfError
 
 
+#: the largest magnitude of a scene's number (coordinate, scale, intensity, colour): the passes run in float32
+#: (3.4e38), and a product of two such numbers (a distance squared, an intensity times a colour) stays finite.
+#: Beyond it numpy's cast overflowed and an image of nothing or of inf was written
+LIMIT = 1e18
+
+
+def check_range(values, what: str) -> None:
+    """Refuse a scene number beyond :data:`LIMIT` in magnitude (``values``: numbers, finite)."""
+    big = [x for x in np.ravel(np.asarray(values, np.float64)) if abs(x) > LIMIT]
+    if big:
+        raise BrdfError(f"{what}: {big[0]:g} is beyond the renderer's range of +-{LIMIT:g} (it runs in float32)")
+
+
 def _vec3(v, what: str) -> tuple[float, float, float]:
     try:
         t = tuple(float(x) for x in (v if np.ndim(v) else (v, v, v)))
@@ -39,6 +52,7 @@ def _vec3(v, what: str) -> tuple[float, float, float]:
         raise BrdfError(f"{what}: expected three numbers, got {v!r}") from None
     if len(t) != 3 or not all(math.isfinite(x) for x in t):
         raise BrdfError(f"{what}: expected three finite numbers, got {v!r}")
+    check_range(t, what)
     return t
 
 
@@ -124,6 +138,7 @@ def _check_light(light) -> None:
     object.__setattr__(light, "intensity", float(light.intensity))
     if min(light.colour) < 0 or not (math.isfinite(light.intensity) and light.intensity >= 0):
         raise BrdfError("light colour and intensity must be finite and >= 0")
+    check_range(light.intensity, "light intensity")
 
 
 # --- textures ------------------------------------------------------------------
@@ -215,7 +230,11 @@ class Mesh:
     name: str = "mesh"
 
     def __post_init__(self):
-        v = np.ascontiguousarray(self.vertices, np.float32)
+        v = np.asarray(self.vertices, np.float64)
+        if v.size and not np.all(np.isfinite(v)):
+            raise BrdfError(f"{self.name}: vertices must be finite")
+        check_range(v, f"{self.name}: a vertex coordinate")
+        v = np.ascontiguousarray(v, np.float32)
         f = np.ascontiguousarray(self.faces, np.int32)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
             raise BrdfError(f"{self.name}: vertices must be a non-empty (V, 3) array")
@@ -326,6 +345,9 @@ class Transform:
         object.__setattr__(self, "rotation", _vec3(self.rotation, "object rotation"))
         if min(abs(s) for s in self.scale) == 0.0:
             raise BrdfError("object scale must be non-zero")
+        if min(abs(s) for s in self.scale) < 1.0 / LIMIT:  # its inverse transforms the normals
+            raise BrdfError(f"object scale: {min(self.scale, key=abs):g} is smaller than the renderer's 1/{LIMIT:g} "
+                            f"(it runs in float32)")
 
     def matrix(self) -> np.ndarray:
         """The 3x4 affine matrix [R S | position] (float64)."""

@@ -43,7 +43,7 @@ from ._compile import counted
 from .gbuffer import GBuffer, slots
 from .image import encode_srgb, tonemap, write_exr, write_png
 from .raster import TILE, tile_grid
-from .scene import DirectionalLight, Light, PointLight, default_lights
+from .scene import DirectionalLight, Light, PointLight, check_range, default_lights
 
 #: colour channels of every rendered image
 CHANNELS = 3
@@ -75,6 +75,7 @@ def check_colour(value, what: str) -> np.ndarray:
     v = np.atleast_1d(np.asarray(value, np.float64))
     if v.shape not in ((1,), (3,)) or not np.all(np.isfinite(v)) or np.any(v < 0):
         raise BrdfError(f"{what}: expected one or three finite numbers >= 0, got {value!r}")
+    check_range(v, what)
     return np.broadcast_to(v, (3,)).copy()
 
 
