@@ -210,13 +210,18 @@ def run_fit_case(case: FitCase, tolerance: float = RIGHT_TOLERANCE) -> dict:
 
 
 def run(models=None, fits=True, progress=False) -> dict:
-    """The whole stress test: ``{"nonfinite": rows, "fits": rows, "nonfinite_total", "silently_wrong"}``."""
+    """The whole stress test: ``{"nonfinite": rows, "fits": rows, "nonfinite_total", "silently_wrong"}``; with
+    ``models``, of those models alone (their hard fits too)."""
     from tqdm import tqdm
 
-    rows = nonfinite_counts(models, progress=progress)
+    # every name resolved before any work (an unknown one was refused after the progress bar had started), and
+    # the hard fits limited to those models as well
+    names = None if models is None else [get_model(m).name for m in models]
+    rows = nonfinite_counts(names, progress=progress)
     fit_rows = []
     if fits:
-        for case in tqdm(fit_cases(), desc="stress: hard fits", disable=not progress):
+        cases = [c for c in fit_cases() if names is None or c.model in names]
+        for case in tqdm(cases, desc="stress: hard fits", disable=not progress):
             fit_rows.append(run_fit_case(case))
     return {"nonfinite": rows, "fits": fit_rows, "nonfinite_total": sum(r["nonfinite"] for r in rows),
             "negative_total": sum(r["negative"] for r in rows),

@@ -84,6 +84,24 @@ def test_stress_cli_counts_zero(tmp_path):
     assert (tmp_path / "s.json").exists()
 
 
+def test_stress_checks_its_models_first_and_fits_only_theirs(monkeypatch, capsys):
+    """``stress -m nosuch`` started its progress bar before the unknown name was refused (the error came after
+    it, not as one line), and ``-m blinn_phong`` ("only this model") ran the hard fits of every model."""
+    from brdffit.errors import BrdfError
+
+    with pytest.raises(BrdfError, match="unknown model 'nosuch'"):
+        stress.run(["nosuch"], progress=True)
+    assert capsys.readouterr().err == ""
+    seen = []
+    monkeypatch.setattr(stress, "nonfinite_counts", lambda names, progress=False: [])
+    monkeypatch.setattr(stress, "run_fit_case", lambda case: seen.append(case.model) or {"verdict": "right"})
+    stress.run(["blinn_phong"])
+    assert seen == ["blinn_phong", "blinn_phong"]  # its bad start, by each optimizer
+    seen.clear()
+    stress.run()
+    assert set(seen) == {"cook_torrance", "ggx", "ward", "blinn_phong"}
+
+
 def test_stress_grid_covers_bounds_and_directions():
     wi, wo = stress.stress_directions()
     assert np.allclose(np.linalg.norm(wi, axis=1), 1) and (wi[:, 2] < 0).any() and (wo[:, 2] < 0).any()
