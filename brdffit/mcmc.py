@@ -73,22 +73,28 @@ def _check_walkers(walkers, n_dim, what):
     if isinstance(walkers, bool) or not isinstance(walkers, (int, np.integer)) or walkers <= 0:
         raise OptionError("walkers", f"{{option}} must be positive (a whole number), not {walkers!r}")
     if walkers < 2 * n_dim:
-        raise OptionError("walkers", f"{{option}} {walkers} is too few for {n_dim} parameters{what}: the ensemble "
-                                     f"sampler needs at least {2 * n_dim}")
+        raise OptionError("walkers", f"{{option}} {walkers} is too few for {what}")
 
 
-def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_channels: int = 1,
+def check_options(walkers, steps, model, likelihood="gaussian", priors=(), n_channels: int | None = None,
                   noise_scale: bool = False, seed=0) -> None:
     """Validate MCMC options before any work; raises :class:`BrdfError` with one-line messages.
 
     The walkers are counted against the parameters sampled: those of the
-    model for ``n_channels`` channels, plus the noise scale when it is sampled.
+    model for ``n_channels`` channels, plus the noise scale when it is sampled;
+    ``n_channels`` None (the data not read yet) counts one channel, the fewest.
     ``steps`` None means: until the chain is 50 autocorrelation times long.
     """
     model = get_model(model)
-    n_dim = Layout(model, n_channels).size + bool(noise_scale)
-    _check_walkers(walkers, n_dim, f" ({n_channels} channel{'s' if n_channels > 1 else ''}"
-                                   f"{', noise scale' if noise_scale else ''})")
+    n_dim = Layout(model, n_channels or 1).size + bool(noise_scale)
+    if n_channels is None:  # worded for any data: "3 parameters (1 channel)" misled on a file of three
+        _check_walkers(walkers, n_dim, f"{model.name}: the ensemble sampler needs at least twice its parameters "
+                                       f"({2 * n_dim} for one channel, "
+                                       f"{2 * (Layout(model, 3).size + bool(noise_scale))} for three)")
+    else:
+        _check_walkers(walkers, n_dim, f"{n_dim} parameters ({n_channels} channel{'s' if n_channels > 1 else ''}"
+                                       f"{', noise scale' if noise_scale else ''}): the ensemble sampler needs at "
+                                       f"least {2 * n_dim}")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps <= 0):
         raise OptionError("steps", f"{{option}} must be positive (a whole number), not {steps!r}")
     whole("seed", seed, least=0)  # numpy's seeds are >= 0

@@ -101,6 +101,19 @@ def test_walkers_rechecked_with_channels():
         mcmc.sample(s, r, walkers=4, steps=10, progress=False)
 
 
+def test_walkers_checked_before_the_data_do_not_assume_one_channel():
+    """Before a file is read its channel count is unknown: ``--walkers 3`` on a 3-channel file said "too few for
+    3 parameters (1 channel): needs at least 6", and 6 then failed with "needs at least 14"."""
+    with pytest.raises(BrdfError, match=r"--walkers 3 is too few for cook_torrance: the ensemble sampler needs at "
+                                        r"least twice its parameters \(6 for one channel, 14 for three\)"):
+        try:
+            mcmc.check_options(3, 100, "cook_torrance")
+        except BrdfError as e:
+            raise BrdfError(e.named("--walkers")) from None
+    with pytest.raises(BrdfError, match=r"too few for 7 parameters \(3 channels\)"):
+        mcmc.check_options(6, 100, "cook_torrance", n_channels=3)
+
+
 def test_a_fit_whose_loss_is_not_finite_is_not_sampled(tmp_path):
     # a sigma of 1e-300 (its weight squared overflows): every walker's log-probability is -inf, and emcee ran the
     # whole chain without a move, printing numpy's "invalid value" warnings, and wrote that chain as a posterior
