@@ -157,7 +157,7 @@ def run(args):
         from brdffit import mcmc
 
         mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior,
-                           seed=args.seed)
+                           noise_scale=args.noise_scale, seed=args.seed)
     samples = io.load_samples(args.file, **read_options(args))
     if args.mcmc:
         mcmc.check_options(args.walkers, args.steps, brdffit.get_model(models[0]), args.likelihood, args.prior,
