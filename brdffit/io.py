@@ -52,7 +52,7 @@ import numpy as np
 
 from .angles import to_angles
 from .atomic import atomic_write
-from .errors import BrdfError, DataError
+from .errors import BrdfError, DataError, OptionError
 from .merl import (EDGE, MERL_BYTES, MERL_CHANNELS, MERL_SCALE, MERL_SHAPE, MERL_SIZE, from_half_diff,  # noqa: F401
                    half_diff, merl_angles, merl_bins, merl_directions, merl_index, merl_lookup, merl_weights,
                    read_merl, write_merl)
@@ -384,6 +384,13 @@ def _csv_header(path, name) -> tuple[str, int]:
     raise BrdfError(f"{name}: the file is empty" if blank else f"{name}: no header row (the file has only comments)")
 
 
+def check_digits(digits) -> int:
+    """A CSV's significant digits: a whole number in [1, 17] (17 is lossless)."""
+    if isinstance(digits, bool) or not (isinstance(digits, (int, np.integer)) and 1 <= digits <= 17):
+        raise OptionError("digits", f"{{option}} {digits!r} must be a whole number in [1, 17] (17 is lossless)")
+    return int(digits)
+
+
 def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 9, comments=()) -> int:
     """Write ``samples`` as CSV, atomically; return the number of rows written.
 
@@ -396,8 +403,7 @@ def write_csv(path, samples: SampleSet, *, radians: bool = False, digits: int = 
     for c in samples.channels:
         if not c or c in ANGLES or c.startswith("sigma") or any(ch in c for ch in ',#"\n') or c != c.strip():
             raise BrdfError(f"write_csv: channel name '{c}' cannot be a CSV column name")
-    if not (isinstance(digits, (int, np.integer)) and 1 <= digits <= 17):
-        raise BrdfError(f"write_csv: digits = {digits}: a whole number in [1, 17]")
+    check_digits(digits)
     keep = samples.mask.all(axis=1)
     s = samples if keep.all() else samples.subset(keep)
     ti, pi_ = to_angles(s.wi)

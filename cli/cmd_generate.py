@@ -53,11 +53,12 @@ def add_parser(sub):
 def run(args):
     from pathlib import Path
 
-    from brdffit import synth
+    from brdffit import io, synth
 
     from .common import output_file
 
     out = Path(output_file(args.output, (".csv", ".binary"), "-o"))
+    io.check_digits(args.digits)  # before the data are made
     options = {k: getattr(args, k) for k in GEOMETRY_OPTIONS if getattr(args, k) is not None}
     noise = synth.Instrument(**{k: getattr(args, k) for k in NOISE_FLAGS if getattr(args, k) is not None})
     channels = [c.strip() for c in args.channels.split(",")] if args.channels else None

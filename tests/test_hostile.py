@@ -126,6 +126,15 @@ def test_render_refuses_a_scene_number_beyond_float32_in_one_line(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("digits", ["0", "40"])
+def test_generate_refuses_its_digits_before_any_work(tmp_path, digits):
+    # "write_csv: digits = 0" (the library's function, not the flag), and only once the whole data set was made
+    out = tmp_path / "g.csv"
+    r = run_cli("generate", "-m", "lambert", "-g", "hemisphere", "--n", "10", "--digits", digits, "-o", out)
+    _one_line_error(r, f"--digits {digits} must be a whole number in [1, 17]")
+    assert "write_csv" not in r.stderr and not list(tmp_path.iterdir())
+
+
 def test_library_limits_name_the_option():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(ResourceError, match="lower starts"):
