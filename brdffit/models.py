@@ -556,6 +556,8 @@ def get_model(name: str | Model) -> Model:
     """The model called ``name``; ``a+b+c`` builds a sum of lobes."""
     if isinstance(name, Model):
         return name
+    if not isinstance(name, str):  # a list of models (for fit_batch) or a number raised AttributeError
+        raise BrdfError(f"a model is a name such as 'cook_torrance' or a Model, not {name!r}")
     return _get_model(name.strip())
 
 
@@ -591,7 +593,10 @@ def as_param_arrays(model: Model, params: Mapping, dtype=np.float64) -> dict[str
     out = {}
     for name, value in params.items():
         spec = model.spec(name)
-        arr = np.asarray(value, dtype=dtype)
+        try:
+            arr = np.asarray(value, dtype=dtype)
+        except (TypeError, ValueError):
+            raise BrdfError(f"parameter '{name}' = {value!r} is not a number") from None
         if arr.ndim > 1 or (arr.ndim == 1 and not spec.per_channel):
             raise BrdfError(f"parameter '{name}' of '{model.name}' is shared by all channels: give one number")
         if not np.all(np.isfinite(arr)):

@@ -53,10 +53,14 @@ class SampleSet:
         c = values.shape[1]
         channels = tuple(self.channels)
         if len(channels) != c:
+            if channels != ("value",):  # names given for another count: were silently replaced by 0, 1, 2...
+                raise BrdfError(f"sample set: {len(channels)} channel names {', '.join(map(str, channels))} for "
+                                f"{c} value columns")
             channels = ("value",) if c == 1 else tuple(str(i) for i in range(c))
         sigma = None if self.sigma is None else np.broadcast_to(np.asarray(self.sigma, np.float64), (n, c)).copy()
         mask = np.ones((n, c), bool) if self.mask is None else np.broadcast_to(np.asarray(self.mask, bool), (n, c)).copy()
         weights = None if self.weights is None else np.asarray(self.weights, np.float64).reshape(n)
+        _check(wi, wo, values, sigma, mask, weights)
         for name, val in (("wi", wi), ("wo", wo), ("values", values), ("sigma", sigma), ("mask", mask),
                           ("weights", weights)):
             object.__setattr__(self, name, val)
@@ -94,3 +98,32 @@ class SampleSet:
         return dataclasses.replace(
             self, values=self.values[:, idx], sigma=None if self.sigma is None else self.sigma[:, idx],
             mask=self.mask[:, idx], channels=tuple(self.channels[i] for i in idx))
+
+
+#: how far from 1 a direction's length may be (float32 directions normalised in float32 are within 1e-7)
+UNIT = 1e-6
+
+
+def _check(wi, wo, values, sigma, mask, weights) -> None:
+    """What every reader checks of its file, checked of a set built from arrays too (a user's directions of
+    length 2, or NaN, gave a fit that said only "does not explain the data"; a negative sigma, identifiability
+    words).  The first bad row is named, counted from 0."""
+    for name, w in (("wi", wi), ("wo", wo)):
+        length = np.sqrt(np.einsum("ij,ij->i", w, w))
+        bad = ~(np.abs(length - 1.0) <= UNIT)
+        if bad.any():
+            i = int(np.argmax(bad))
+            what = "is not finite" if not np.all(np.isfinite(w[i])) else f"has length {length[i]:.9g}"
+            raise BrdfError(f"sample set: {name} row {i} {what} (directions are unit vectors)")
+    for name, a, need in (("values", values, "finite"), ("sigma", sigma, "finite and positive")):
+        if a is None:
+            continue
+        bad = mask & ~(np.isfinite(a) & (a > 0 if name == "sigma" else True))
+        if bad.any():
+            i, c = (int(v) for v in np.argwhere(bad)[0])
+            raise BrdfError(f"sample set: {name} row {i}, channel {c} is {float(a[i, c]):g} (where a value is "
+                            f"fitted, {name} must be {need})")
+    if weights is not None and not np.all(np.isfinite(weights) & (weights >= 0)):
+        i = int(np.argmax(~(np.isfinite(weights) & (weights >= 0))))
+        raise BrdfError(f"sample set: weights row {i} is {float(weights[i]):g} (weights are finite and >= 0)")
+

@@ -135,6 +135,56 @@ def test_generate_refuses_its_digits_before_any_work(tmp_path, digits):
     assert "write_csv" not in r.stderr and not list(tmp_path.iterdir())
 
 
+def _set(**kw):
+    s, _ = synth.generate("cook_torrance", {"kd": 0.5, "f0": 0.04, "roughness": 0.3}, "hemisphere", seed=0,
+                          noise=NOISE, n=60)
+    return {"wi": s.wi, "wo": s.wo, "values": s.values, "sigma": s.sigma, **kw}
+
+
+@pytest.mark.parametrize("change,needle", [
+    (lambda a: {"wi": 2 * a["wi"]}, "wi row 0 has length 2"),
+    (lambda a: {"wo": np.where(np.arange(60)[:, None] == 7, np.nan, a["wo"])}, "wo row 7 is not finite"),
+    (lambda a: {"sigma": -a["sigma"]}, "sigma row 0, channel 0 is -"),
+    (lambda a: {"values": np.where(np.arange(60)[:, None] == 3, np.inf, a["values"])}, "values row 3, channel 0 is inf"),
+    (lambda a: {"weights": -np.ones(60)}, "weights row 0 is -1"),
+    (lambda a: {"channels": ("r", "g")}, "2 channel names r, g for 1 value columns"),
+])
+def test_a_sample_set_built_from_arrays_is_checked_as_a_file_is(change, needle):
+    # directions of length 2 or NaN gave a fit that said only "does not explain the data", a negative sigma
+    # identifiability words, and channel names of another count were replaced by 0, 1, ... silently
+    a = _set()
+    with pytest.raises(BrdfError, match=needle):
+        brdffit.SampleSet(**{**a, **change(a)})
+    masked = brdffit.SampleSet(**{**a, "values": np.where(np.arange(60)[:, None] == 3, np.nan, a["values"]),
+                                  "mask": np.arange(60)[:, None] != 3})  # a value not fitted may be missing
+    assert masked.n == 60
+
+
+@pytest.mark.parametrize("kw,needle", [
+    ({"x0": {"bogus": 1.0}}, "has no parameter 'bogus'"),  # ignored: the fit ran from the defaults
+    ({"x0": {"roughness": float("nan")}}, "'roughness' = nan is not finite"),  # solved from NaN
+    ({"x0": {"roughness": 5.0}}, "'roughness' = 5.0 is outside its bounds"),  # clipped silently
+    ({"x0": {"kd": [0.1, 0.2]}}, "'kd' has 2 values for 1 channel$"),  # numpy's broadcasting ValueError
+    ({"x0": {"kd": "a"}}, "'kd' = 'a' is not a number"),  # JAX's TypeError
+    ({"x0": [0.5, 0.04, 0.3]}, "x0 is a dict of parameter values"),
+    ({"model": 42}, "a model is a name such as 'cook_torrance' or a Model, not 42"),  # AttributeError
+    ({"use_weights": "no"}, "use_weights is True or False"),  # "no" is true: the weights were used
+])
+def test_fit_refuses_bad_arguments_by_name(kw, needle):
+    s = brdffit.SampleSet(**_set())
+    kw = {"model": "cook_torrance", **kw}
+    with pytest.raises(BrdfError, match=needle):
+        fitting.fit(s, **kw)
+
+
+def test_fit_and_fit_batch_refuse_what_is_not_a_sample_set_or_a_model():
+    with pytest.raises(BrdfError, match="the samples are a SampleSet .* not str 'file.csv'"):
+        fitting.fit("file.csv", "lambert")  # AttributeError: 'str' object has no attribute 'n_channels'
+    s = brdffit.SampleSet(**_set())
+    with pytest.raises(BrdfError, match=r"not \['lambert', 'ggx'\]"):
+        fitting.fit_batch([s, s], ["lambert", "ggx"], progress=False)  # AttributeError: 'list' ... 'strip'
+
+
 def test_library_limits_name_the_option():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(ResourceError, match="lower starts"):

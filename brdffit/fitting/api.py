@@ -15,8 +15,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..aot import to_device
-from ..errors import OptionError
-from ..models import Model, get_model
+from ..errors import BrdfError, OptionError
+from ..models import Model, as_param_arrays, get_model
 from ..params import broadcast_channels
 from ..results import FitResult
 from ..samples import SampleSet
@@ -101,7 +101,16 @@ def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, see
     layout = spec.layout
     if x0 is None:
         return initial_guess(spec, samples, d_host, scan_fn(spec), seed)
-    full = broadcast_channels(spec.model, {**spec.model.defaults(), **x0}, spec.n_channels)
+    if not isinstance(x0, Mapping):
+        raise OptionError("x0", f"{{option}} is a dict of parameter values, not {type(x0).__name__}")
+    # names, numbers, bounds and channel counts checked (a name the model lacks was ignored, a start outside the
+    # box clipped, NaN solved from; a wrong channel count or a string raised numpy's and JAX's errors)
+    given = as_param_arrays(spec.model, x0)
+    for name, v in given.items():
+        if v.ndim == 1 and len(v) not in (1, spec.n_channels):
+            c = spec.n_channels
+            raise BrdfError(f"parameter '{name}' has {len(v)} values for {c} channel{'s' if c != 1 else ''}")
+    full = broadcast_channels(spec.model, {**spec.model.defaults(), **given}, spec.n_channels)
     first = layout.flatten({k: np.asarray(v) for k, v in full.items()})
     return np.clip(first, layout.lower, layout.upper)
 
@@ -188,6 +197,8 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     if search_mode not in SEARCHES:
         raise OptionError("search_mode", f"unknown search '{search_mode}' (known: {', '.join(SEARCHES)})")
     check_enough_samples(samples, model)
+    if not isinstance(use_weights, (bool, np.bool_)):  # "no" was true: the weights were used
+        raise OptionError("use_weights", f"{{option}} is True or False, not {use_weights!r}")
     spec = Spec(model, samples.n_channels, loss)
     check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
     method = method_for(spec, optimizer)

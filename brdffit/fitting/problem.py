@@ -85,6 +85,9 @@ def check_enough_samples(samples: SampleSet, model: Model, n_params: int | None 
     One value more than the parameters is the least that leaves a residual
     degree of freedom for an uncertainty estimate.
     """
+    if not isinstance(samples, SampleSet):  # a file name raised AttributeError
+        raise BrdfError(f"the samples are a SampleSet (brdffit.io.load_samples reads a file), not "
+                        f"{type(samples).__name__} {samples!r:.60}")
     n_params = Layout(model, samples.n_channels).size if n_params is None else n_params
     n_obs = int(np.count_nonzero(samples.mask))
     if n_obs <= n_params:
