@@ -126,4 +126,3 @@ def _check(wi, wo, values, sigma, mask, weights) -> None:
     if weights is not None and not np.all(np.isfinite(weights) & (weights >= 0)):
         i = int(np.argmax(~(np.isfinite(weights) & (weights >= 0))))
         raise BrdfError(f"sample set: weights row {i} is {float(weights[i]):g} (weights are finite and >= 0)")
-

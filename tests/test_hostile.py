@@ -102,7 +102,8 @@ def test_render_refuses_an_exposure_beyond_its_range_before_rendering(tmp_path, 
     (lambda R: R.PointLight(intensity=1e39), "light intensity"),
     (lambda R: R.DirectionalLight(colour=(1e39, 1, 1)), "light colour"),
     (lambda R: R.shade.check_colour(1e39, "ambient"), "ambient"),
-    (lambda R: R.Mesh(np.array([[0, 0, 0], [1e39, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]])), "a vertex coordinate: 1e.39"),
+    (lambda R: R.Mesh(np.array([[0, 0, 0], [1e39, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]])),
+     "a vertex coordinate: 1e.39"),
 ])
 def test_scene_numbers_beyond_the_float32_renderer_are_refused(make, needle):
     """Each rendered an image of nothing (or of inf) after numpy's "overflow encountered in cast" warning, exit 0
@@ -145,7 +146,8 @@ def _set(**kw):
     (lambda a: {"wi": 2 * a["wi"]}, "wi row 0 has length 2"),
     (lambda a: {"wo": np.where(np.arange(60)[:, None] == 7, np.nan, a["wo"])}, "wo row 7 is not finite"),
     (lambda a: {"sigma": -a["sigma"]}, "sigma row 0, channel 0 is -"),
-    (lambda a: {"values": np.where(np.arange(60)[:, None] == 3, np.inf, a["values"])}, "values row 3, channel 0 is inf"),
+    (lambda a: {"values": np.where(np.arange(60)[:, None] == 3, np.inf, a["values"])},
+     "values row 3, channel 0 is inf"),
     (lambda a: {"weights": -np.ones(60)}, "weights row 0 is -1"),
     (lambda a: {"channels": ("r", "g")}, "2 channel names r, g for 1 value columns"),
 ])

@@ -160,5 +160,5 @@ def read(path) -> dict:
     return {"node": shader.getCategory(), "inputs": vals, "metadata": json.loads(mats[0].getDocString() or "{}")}
 
 
-__all__ = ["NODES", "check_channels", "check_name", "check_node", "document", "libraries", "read", "shader_inputs", "target",
-           "validate", "write"]
+__all__ = ["NODES", "check_channels", "check_name", "check_node", "document", "libraries", "read", "shader_inputs",
+           "target", "validate", "write"]

@@ -111,8 +111,7 @@ def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, see
             c = spec.n_channels
             raise BrdfError(f"parameter '{name}' has {len(v)} values for {c} channel{'s' if c != 1 else ''}")
     full = broadcast_channels(spec.model, {**spec.model.defaults(), **given}, spec.n_channels)
-    first = layout.flatten({k: np.asarray(v) for k, v in full.items()})
-    return np.clip(first, layout.lower, layout.upper)
+    return layout.flatten({k: np.asarray(v) for k, v in full.items()})  # within the bounds: checked above
 
 
 # --- solution -> result ---------------------------------------------------------------------------
