@@ -15,13 +15,17 @@ class BrdfError(ValueError):
     so that the CLI can show its own flag instead (:meth:`named`).
     """
 
-    def __init__(self, template: str, option: str | None = None):
-        self.option, self.template = option, template
-        super().__init__(template.format(option=option) if option is not None else template)
+    def __init__(self, template: str, option: str | None = None, also: tuple[str, ...] = ()):
+        self.option, self.template, self.also = option, template, tuple(also)
+        templated = option is not None or bool(self.also)
+        super().__init__(template.format(option=option, **{a: a for a in self.also}) if templated else template)
 
-    def named(self, name: str) -> str:
-        """The message with the option called ``name``."""
-        return self.template.format(option=name) if self.option is not None else str(self)
+    def named(self, name: str, rename=None) -> str:
+        """The message with the option called ``name`` (and each option of ``also``, written ``{max_memory}``
+        in the template, called ``rename(it)``)."""
+        if self.option is None and not self.also:
+            return str(self)
+        return self.template.format(option=name, **{a: (rename or str)(a) for a in self.also})
 
 
 class DataError(BrdfError):

@@ -114,11 +114,12 @@ def limit(max_memory=None) -> int:
 def check(need: int, what: str, option: str | None, max_memory=None) -> int:
     """Raise :class:`ResourceError` unless ``need`` bytes fit; ``option`` is what the user can lower."""
     allowed = limit(max_memory)
-    source = "the limit max_memory" if max_memory is not None else "the memory available now"
+    # the limit named as the option it is ("the limit max_memory" on the command line too, where it is --max-memory)
+    source = "the limit {max_memory}" if max_memory is not None else "the memory available now"
     if need > allowed:
         hint = ": lower {option}" if option else ""
-        raise ResourceError(f"{what} would need about {_gb(need)}, more than {source} ({_gb(allowed)}){hint}",
-                            option)
+        raise ResourceError(f"{what.replace('{', '{{').replace('}', '}}')} would need about {_gb(need)}, more than "
+                            f"{source} ({_gb(allowed)}){hint}", option, ("max_memory",) if max_memory is not None else ())
     return need
 
 

@@ -56,8 +56,8 @@ def message(e: Exception) -> str:
     """One line for a library error or an OS error, options named by their flags."""
     from brdffit.errors import BrdfError
 
-    if isinstance(e, BrdfError) and e.option is not None:
-        return " ".join(e.named(flag(e.option)).split())
+    if isinstance(e, BrdfError) and (e.option is not None or e.also):
+        return " ".join(e.named(flag(e.option) if e.option else "", flag).split())
     if isinstance(e, OSError) and e.filename:
         return f"{e.filename}: {e.strerror}"
     return " ".join(str(e).split())
@@ -71,8 +71,9 @@ def _terminate(signum, frame):
     raise Terminated(128 + signum)
 
 
-#: a value that starts with '-' and is not a flag: a negative number or list of numbers (-1,0,3; -.5; -2e3)
-_NEGATIVE = re.compile(r"^-[0-9.][0-9.,eE+-]*$")
+#: a value that starts with '-' and is not a flag (no flag starts with a digit): a negative number or list of
+#: numbers (-1,0,3; -.5; -2e3), or a negative size (-5G), which the option's own check then refuses by name
+_NEGATIVE = re.compile(r"^-(\d|\.\d)\S*$")
 
 
 def values_of_flags(argv: list[str]) -> list[str]:

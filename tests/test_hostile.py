@@ -187,6 +187,13 @@ def test_fit_and_fit_batch_refuse_what_is_not_a_sample_set_or_a_model():
         fitting.fit_batch([s, s], ["lambert", "ggx"], progress=False)  # AttributeError: 'list' ... 'strip'
 
 
+def test_a_memory_limit_is_named_by_its_flag():
+    # "more than the limit max_memory": the library's name where the command line's is --max-memory
+    r = run_cli("fit", RED, "--max-memory", "1K")
+    _one_line_error(r, "more than the limit --max-memory (0.000977 MB)")
+    assert "max_memory" not in r.stderr
+
+
 def test_library_limits_name_the_option():
     s, _ = synth.generate("lambert", {"albedo": 0.5}, "hemisphere", seed=0, noise=NOISE, n=100)
     with pytest.raises(ResourceError, match="lower starts"):

@@ -450,9 +450,9 @@ def test_cli_takes_negative_coordinates_as_values(tmp_path, fit_file, capsys):
     assert rc == 0, err
     from brdffit.cli.main import build_parser, values_of_flags
 
-    argv = ["render", "-o", "x.png", "-p", "-1", "--eye", "-1,0,3", "--", "-2,0"]
+    argv = ["render", "-o", "x.png", "-p", "-1", "--eye", "-1,0,3", "--max-memory", "-5G", "--", "-2,0"]
     args = build_parser().parse_args(values_of_flags(argv))
-    assert args.eye == "-1,0,3" and args.param == ["-1"] and args.fits == ["-2,0"]
+    assert args.eye == "-1,0,3" and args.param == ["-1"] and args.fits == ["-2,0"] and args.max_memory == "-5G"
 
 
 def test_cli_bad_input_is_one_line_exit_2_and_leaves_no_file(tmp_path, capsys):
