@@ -118,8 +118,9 @@ def check(need: int, what: str, option: str | None, max_memory=None) -> int:
     source = "the limit {max_memory}" if max_memory is not None else "the memory available now"
     if need > allowed:
         hint = ": lower {option}" if option else ""
-        raise ResourceError(f"{what.replace('{', '{{').replace('}', '}}')} would need about {_gb(need)}, more than "
-                            f"{source} ({_gb(allowed)}){hint}", option, ("max_memory",) if max_memory is not None else ())
+        said = what.replace("{", "{{").replace("}", "}}")
+        raise ResourceError(f"{said} would need about {_gb(need)}, more than {source} ({_gb(allowed)}){hint}", option,
+                            ("max_memory",) if max_memory is not None else ())
     return need
 
 
