@@ -588,8 +588,10 @@ def is_builtin(model: Model) -> bool:
     return ok and model is get_model(model.name)
 
 
-def as_param_arrays(model: Model, params: Mapping, dtype=np.float64) -> dict[str, np.ndarray]:
-    """Validate a user's parameter dict against the spec (names, bounds, channel shape)."""
+def as_param_arrays(model: Model, params: Mapping, dtype=np.float64, n_channels: int | None = None
+                    ) -> dict[str, np.ndarray]:
+    """Validate a user's parameter dict against the spec (names, bounds, channel shape; with ``n_channels``, a
+    per-channel parameter has 1 or ``n_channels`` values)."""
     out = {}
     for name, value in params.items():
         spec = model.spec(name)
@@ -604,7 +606,16 @@ def as_param_arrays(model: Model, params: Mapping, dtype=np.float64) -> dict[str
         if np.any(arr < spec.lower) or np.any(arr > spec.upper):
             raise BrdfError(f"parameter '{name}' = {value} is outside its bounds [{spec.lower:g}, {spec.upper:g}]")
         out[name] = arr
+    if n_channels is not None:
+        check_channel_counts(out, n_channels)
     return out
+
+
+def check_channel_counts(params: Mapping, n_channels: int) -> None:
+    """Each value (a number, or a list or array per channel) has 1 or ``n_channels`` entries."""
+    for name, v in params.items():
+        if np.size(v) not in (1, n_channels):
+            raise BrdfError(f"parameter '{name}' has {np.size(v)} values for {n_channels} channels")
 
 
 # =====================================================================================================

@@ -33,7 +33,7 @@ import numpy as np
 
 from .atomic import write_bytes, write_text
 from .errors import BrdfError, FitFileError
-from .models import Model, as_param_arrays, get_model
+from .models import Model, as_param_arrays, check_channel_counts, get_model
 from .params import Layout, params_to_json
 
 FORMAT = 1
@@ -254,9 +254,7 @@ def material(model: Model | str, params: Mapping, channels=None, label: str = ""
         if isinstance(channels, str) or not all(isinstance(c, str) for c in channels) or not channels:
             raise BrdfError("'channels' must be a non-empty list of names")
         channels = tuple(channels)
-        for name, v in checked.items():
-            if v.ndim == 1 and v.size not in (1, len(channels)):
-                raise BrdfError(f"parameter '{name}' has {v.size} values for {len(channels)} channels")
+        check_channel_counts(checked, len(channels))
         full = {**{s.name: np.asarray(s.default) for s in model.params}, **checked}
         return FitEntry(model, params_to_json(model, full, len(channels)), channels, str(label or model.name))
     except FitFileError:

@@ -43,7 +43,7 @@ import numpy as np
 from . import io as bio
 from .atomic import write_text
 from .errors import BrdfError
-from .models import Model, as_param_arrays, get_model
+from .models import Model, as_param_arrays, check_channel_counts, get_model
 from .angles import to_dirs
 from .params import params_to_json, parse_assignments
 from .samples import SampleSet
@@ -259,9 +259,7 @@ def _channel_names(params, model, channels):
     if len(lens) > 1:
         raise BrdfError(f"per-channel parameters have different channel counts: {sorted(lens)}")
     n = len(channels) if channels else (lens.pop() if lens else 1)
-    for s in model.params:
-        if s.per_channel and np.size(params[s.name]) not in (1, n):
-            raise BrdfError(f"parameter '{s.name}' has {np.size(params[s.name])} values for {n} channels")
+    check_channel_counts({s.name: params[s.name] for s in model.params if s.per_channel}, n)
     if channels:
         names = tuple(channels)
         bad = [c for c in names if c in bio.ANGLES or c.startswith("sigma") or not _CHANNEL.fullmatch(c)]
@@ -342,7 +340,6 @@ def generate(model: Model | str, params: Mapping | Sequence[str] = (), geometry:
     saturated = np.flatnonzero((y > noise.saturation).any(axis=1))
     y = np.minimum(y, noise.saturation)
 
-    sigma = None
     with np.errstate(over="ignore", invalid="ignore"):
         sigma = np.sqrt(var) if noise.noisy else None
     if not (np.all(np.isfinite(y)) and (sigma is None or np.all(np.isfinite(sigma)))):

@@ -80,18 +80,17 @@ def values_of_flags(argv: list[str]) -> list[str]:
     """``--eye -1,0,3`` as ``--eye=-1,0,3`` (and ``-p -1`` as ``-p-1``): argparse reads a token that starts
     with '-' and is not a plain negative number as a flag, so negative coordinates were "expected one
     argument".  Nothing after ``--`` is touched."""
+    cut = argv.index("--") if "--" in argv else len(argv)
     out: list[str] = []
-    for i, tok in enumerate(argv):
+    for tok in argv[:cut]:
         prev = out[-1] if out else ""
-        if "--" in argv[:i]:
-            out.append(tok)
-        elif _NEGATIVE.match(tok) and prev.startswith("--") and len(prev) > 2 and "=" not in prev:
+        if _NEGATIVE.match(tok) and prev.startswith("--") and len(prev) > 2 and "=" not in prev:
             out[-1] = f"{prev}={tok}"
         elif _NEGATIVE.match(tok) and re.fullmatch(r"-[A-Za-z]", prev):
             out[-1] = prev + tok
         else:
             out.append(tok)
-    return out
+    return out + argv[cut:]
 
 
 def main(argv=None) -> int:

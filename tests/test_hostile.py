@@ -166,7 +166,7 @@ def test_a_sample_set_built_from_arrays_is_checked_as_a_file_is(change, needle):
     ({"x0": {"bogus": 1.0}}, "has no parameter 'bogus'"),  # ignored: the fit ran from the defaults
     ({"x0": {"roughness": float("nan")}}, "'roughness' = nan is not finite"),  # solved from NaN
     ({"x0": {"roughness": 5.0}}, "'roughness' = 5.0 is outside its bounds"),  # clipped silently
-    ({"x0": {"kd": [0.1, 0.2]}}, "'kd' has 2 values for 1 channel$"),  # numpy's broadcasting ValueError
+    ({"x0": {"kd": [0.1, 0.2]}}, "'kd' has 2 values for 1 channels$"),  # numpy's broadcasting ValueError
     ({"x0": {"kd": "a"}}, "'kd' = 'a' is not a number"),  # JAX's TypeError
     ({"x0": [0.5, 0.04, 0.3]}, "x0 is a dict of parameter values"),
     ({"model": 42}, "a model is a name such as 'cook_torrance' or a Model, not 42"),  # AttributeError

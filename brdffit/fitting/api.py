@@ -15,7 +15,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..aot import to_device
-from ..errors import BrdfError, OptionError
+from ..errors import OptionError
 from ..models import Model, as_param_arrays, get_model
 from ..params import broadcast_channels
 from ..results import FitResult
@@ -105,11 +105,7 @@ def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, see
         raise OptionError("x0", f"{{option}} is a dict of parameter values, not {type(x0).__name__}")
     # names, numbers, bounds and channel counts checked (a name the model lacks was ignored, a start outside the
     # box clipped, NaN solved from; a wrong channel count or a string raised numpy's and JAX's errors)
-    given = as_param_arrays(spec.model, x0)
-    for name, v in given.items():
-        if v.ndim == 1 and len(v) not in (1, spec.n_channels):
-            c = spec.n_channels
-            raise BrdfError(f"parameter '{name}' has {len(v)} values for {c} channel{'s' if c != 1 else ''}")
+    given = as_param_arrays(spec.model, x0, n_channels=spec.n_channels)
     full = broadcast_channels(spec.model, {**spec.model.defaults(), **given}, spec.n_channels)
     return layout.flatten({k: np.asarray(v) for k, v in full.items()})  # within the bounds: checked above
 

@@ -242,8 +242,6 @@ class Mesh:
             raise BrdfError(f"{self.name}: faces must be a non-empty (F, 3) array")
         if f.min() < 0 or f.max() >= len(v):
             raise BrdfError(f"{self.name}: face indices out of range [0, {len(v) - 1}]")
-        if not np.all(np.isfinite(v)):
-            raise BrdfError(f"{self.name}: vertices must be finite")
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "faces", f)
         n = vertex_normals(v, f) if self.normals is None else np.asarray(self.normals, np.float32)
