@@ -10,4 +10,7 @@ if [[ "${1:-}" == "--all" ]]; then
     marks=()
     shift
 fi
-exec .venv/bin/python -m pytest -q --nbmake "${marks[@]}" tests notebooks "$@"
+# test files side by side in one worker per core (at most 4), each file's tests in one worker, so that they share
+# its compiled functions: 356 s against 604 s in one process on 2 cores (the same 627 tests, warm caches)
+workers=$(.venv/bin/python -c "import os; print(max(1, min(4, len(os.sched_getaffinity(0)))))")
+exec .venv/bin/python -m pytest -q --nbmake -n "$workers" --dist loadfile --durations=15 "${marks[@]}" tests notebooks "$@"
