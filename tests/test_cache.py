@@ -277,3 +277,17 @@ def test_a_build_prepares_every_function_whatever_the_process_ran_before():
     with aot.building():
         assert aot.exporting()
     assert not aot.exporting()
+
+
+def test_the_package_metadata_builds_with_setuptools_after_its_deprecations():
+    """pyproject.toml's licence is an SPDX string, with the setuptools that reads it (the table form
+    ``{ text = "MIT" }`` warned at every install that setuptools refuses it from 2027-02-18: a fresh
+    install would then fail)."""
+    import re
+    import tomllib
+
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as fh:
+        meta = tomllib.load(fh)
+    assert isinstance(meta["project"]["license"], str)
+    need = [r for r in meta["build-system"]["requires"] if r.startswith("setuptools")]
+    assert need and int(re.search(r">=\s*(\d+)", need[0]).group(1)) >= 77
