@@ -279,7 +279,7 @@ def test_a_build_prepares_every_function_whatever_the_process_ran_before():
     assert not aot.exporting()
 
 
-def test_the_package_metadata_builds_with_setuptools_after_its_deprecations():
+def test_the_licence_is_an_spdx_string_with_the_setuptools_that_reads_it():
     """pyproject.toml's licence is an SPDX string, with the setuptools that reads it (the table form
     ``{ text = "MIT" }`` warned at every install that setuptools refuses it from 2027-02-18: a fresh
     install would then fail)."""
