@@ -123,6 +123,7 @@ def _check(wi, wo, values, sigma, mask, weights) -> None:
             i, c = (int(v) for v in np.argwhere(bad)[0])
             raise BrdfError(f"sample set: {name} row {i}, channel {c} is {float(a[i, c]):g} (where a value is "
                             f"fitted, {name} must be {need})")
-    if weights is not None and not np.all(np.isfinite(weights) & (weights >= 0)):
-        i = int(np.argmax(~(np.isfinite(weights) & (weights >= 0))))
+    ok = None if weights is None else np.isfinite(weights) & (weights >= 0)
+    if ok is not None and not ok.all():
+        i = int(np.argmax(~ok))
         raise BrdfError(f"sample set: weights row {i} is {float(weights[i]):g} (weights are finite and >= 0)")
