@@ -9,18 +9,16 @@ from __future__ import annotations
 
 import os
 
-from ._deferred import configure
+import jax
 
-configure()
-
-
+jax.config.update("jax_enable_x64", True)
 
 
 def _cache_root() -> str | None:
     """brdffit's cache folder (``BRDFFIT_CACHE_DIR``, else the user's cache), None when switched off.
 
-    It holds compiled executables (:mod:`brdffit.aot`); JAX's own persistent
-    compilation cache is not used (a corrupt entry there warns on every run).
+    It holds compiled executables and exported modules (:mod:`brdffit.aot`), used only while the folder is
+    the user's own.
     """
     if os.environ.get("BRDFFIT_NO_CACHE"):
         return None
@@ -34,6 +32,10 @@ from .models import Model, Param, get_model, list_models, sum_of  # noqa: E402
 from .params import Layout, parse_assignments  # noqa: E402
 
 __version__ = "0.1.0"
+
+from . import aot  # noqa: E402
+
+aot.configure()
 
 
 def __getattr__(name):

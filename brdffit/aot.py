@@ -1,38 +1,41 @@
-"""Compiled executables kept on disk between processes: a cold command skips tracing, lowering and compiling.
+"""Compiled functions that persist between processes, through JAX's public APIs alone.
 
-A cold ``brdffit fit`` spent most of its time not computing but preparing
-code: tracing the solvers (3 s of 5 s, measured with cProfile), then lowering
-and compiling them again on every run even with JAX's persistent cache and
-exported StableHLO (0.6 s).  :class:`cached` therefore serializes each
-compiled executable (``jax.experimental.serialize_executable``) under a key
-made of the function's name, its argument signature (tree, shapes, dtypes,
-weak types) and :func:`runtime_key` (jax and jaxlib versions, backend and
-device, the CPU's features, ``XLA_FLAGS``, float64 mode and a hash of brdffit's
-own source), and a later process loads it in about a millisecond.
+A fit calls three to six compiled functions (the search's scan, the solve, the
+uncertainty summary).  Preparing them, not computing with them, is most of a
+one-shot ``brdffit fit``: tracing a solver takes 0.3-1 s, compiling it 0.5-1.7 s.
+Two caches on disk, both in brdffit's cache folder, remove that work from
+every process after the first:
 
-The cache is safe to share and to lose: entries are written atomically (a
-reader never sees half a file; concurrent processes at worst compile twice);
-an entry that cannot be read, from a crash or another version, is replaced
-by a fresh compile, not warned about on every run (JAX's own persistent
-cache, measured here, warns and recompiles each time and never replaces it,
-so brdffit does not use it); a read-only or missing cache folder only makes
-every run compile, quietly.  ``BRDFFIT_CACHE_DIR`` moves the cache,
-``BRDFFIT_NO_CACHE=1`` turns it off.  The entries are pickles of XLA
-executables: like JAX's cache, a cache folder is trusted as the user's own.
+*Executables*: JAX's persistent compilation cache
+    (``jax_compilation_cache_dir``), set to ``CACHE/xla`` when brdffit is
+    imported, unless the program has set a folder of its own.  Entries are
+    XLA's serialized executables keyed by JAX on the lowered module, the
+    compile options, the device and the JAX version; brdffit bounds the folder
+    to :data:`MAX_XLA_BYTES` (least recently used entries go), which also
+    makes JAX lock the folder while it reads or writes an entry, so that
+    processes sharing it never read half an entry.
 
-A process that finds no executable must compile one, and before this trace and
-lower the function (0.3-1 s each, in Python, while the other core compiles).
-:func:`brdffit.prebuild.build` (``python -m brdffit.prebuild``, run by ``scripts/setup.sh``) exports
-the functions of the built-in models' default fits once, as StableHLO with the
-sample and start counts symbolic (``jax.export`` shape polymorphism), so that a
-first run lowers the stored module instead of tracing.  A function whose code
-needs concrete sizes is left to trace; a stale or corrupt module is traced
-around, quietly.
+*Exported modules*: the StableHLO of the built-in models' functions
+    (:mod:`jax.export`, a flatbuffer), with the sample and start counts
+    symbolic, written to ``CACHE/exported/BUILD`` the first time a function is
+    prepared.  A later process lowers the stored module instead of tracing the
+    Python function (tracing is most of a first run), for any number of
+    samples.  ``BUILD`` is a hash of the jax and jaxlib versions, float64 mode
+    and brdffit's own source, so that a module never outlives the code it was
+    made from; the folders of all but the :data:`KEEP` builds used last are
+    removed.  A module that cannot be read is made again, quietly.
 
-Beside each executable it compiles, :class:`cached` writes an entry of
-:mod:`brdffit.xrt`, which jaxlib's runtime runs without JAX: a process that has
-not imported JAX (a warm ``brdffit fit``) calls those, and imports JAX only for
-what is not on disk (:mod:`brdffit._deferred`).
+Both hold code that runs in the user's process, so both are used only in a
+folder that is the user's own: owned by the user and writable by nobody else
+(:func:`trusted`).  Any other folder (a shared scratch disk, a group folder) is
+not read at all, with one warning.  The cache folder is ``BRDFFIT_CACHE_DIR``,
+else ``$XDG_CACHE_HOME/brdffit`` (``~/.cache/brdffit``), created with mode
+0700; ``BRDFFIT_NO_CACHE=1`` turns both caches off.  Nothing in it is ever
+unpickled.
+
+XLA options: :data:`COMPILE_OPTIONS` are passed to every CPU compile; an
+option that the installed XLA does not know (a retired flag) is dropped with
+one warning, and the fit goes on without it.
 """
 
 from __future__ import annotations
@@ -41,26 +44,92 @@ import contextlib
 import functools
 import hashlib
 import os
-import pickle
-import platform
 import shutil
+import stat
 import threading
+import warnings
 from pathlib import Path
 
-from . import _cache_root, xrt
-from ._deferred import jax
+import jax
+
+from . import _cache_root
 
 
-def _cpu_features() -> str:
-    """What the compiled code may use of this CPU: an executable built for another CPU must not load here."""
+class CacheWarning(UserWarning):
+    """The cache folder is not used (not the user's own), or an XLA option was dropped."""
+
+
+#: bytes of executables kept in ``CACHE/xla`` at most (JAX evicts the least recently used beyond it)
+MAX_XLA_BYTES = 2 << 30
+#: build folders of exported modules kept: this build's and the three used most recently
+KEEP = 4
+
+
+def trusted(path: str) -> bool:
+    """Whether ``path`` is a folder of the user's own: owned by this user and writable by nobody else.
+
+    Code from any other folder could be anyone's: an executable or a module
+    found there would run in this process.
+    """
     try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith(("flags", "Features")):
-                    return line.split(":", 1)[1].strip()
+        st = os.stat(path)
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+
+
+_WARNED: set = set()
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _WARNED:
+        _WARNED.add(key)
+        warnings.warn(message, CacheWarning, stacklevel=3)
+
+
+def _own_folder(path: str) -> str | None:
+    """``path``, made (mode 0700) where missing, if it is the user's own (:func:`trusted`); None with one
+    warning where it is not; None quietly where it cannot be made (a read-only home: every run compiles)."""
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except OSError:
+        return None
+    if trusted(path):
+        return path
+    try:
+        st = os.stat(path)
+        why = "not yours" if st.st_uid != os.getuid() else f"writable by others (mode {stat.S_IMODE(st.st_mode):o})"
+    except OSError:
+        why = "not readable"
+    _warn_once(path, f"the cache folder {path} is {why}: it is not used, since compiled code found there would "
+                     f"run in this process (chmod go-w it, or set BRDFFIT_CACHE_DIR to a folder of your own)")
+    return None
+
+
+def folder() -> str | None:
+    """brdffit's cache folder if it may be used (:func:`trusted`), else None."""
+    root = _cache_root()
+    return None if root is None else _own_folder(root)
+
+
+def configure() -> None:
+    """Point JAX's persistent compilation cache at ``CACHE/xla`` (called once, when brdffit is imported).
+
+    A folder the program chose itself (``jax_compilation_cache_dir`` set before
+    brdffit was imported, or ``JAX_COMPILATION_CACHE_DIR``) is left as it is.
+    Every executable is kept, however quick its compile (JAX's default keeps
+    only those over a second), in at most :data:`MAX_XLA_BYTES`.
+    """
+    if jax.config.jax_compilation_cache_dir:
+        return
+    root = folder()
+    xla = None if root is None else _own_folder(os.path.join(root, "xla"))
+    if xla is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", xla)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    jax.config.update("jax_compilation_cache_max_size", MAX_XLA_BYTES)
 
 
 def _digest(*parts: str) -> str:
@@ -75,86 +144,49 @@ def _digest(*parts: str) -> str:
     return h.hexdigest()
 
 
-def _key(*parts: str) -> str:
-    """A hash of ``parts``, jax's and jaxlib's versions, float64 mode and brdffit's own source."""
+@functools.lru_cache(maxsize=1)
+def export_key() -> str:
+    """What an exported module depends on: the jax and jaxlib versions, float64 mode and brdffit's source."""
     import jaxlib
 
-    return _digest(jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64), *parts)
+    return _digest(jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64))
 
 
-@functools.lru_cache(maxsize=1)
-def runtime_key() -> str:
-    """Everything an executable depends on besides its own function and arguments: :func:`_key` and the device,
-    the CPU's features and ``XLA_FLAGS``.  Before JAX is imported the same strings are read from jaxlib
-    (:func:`brdffit.xrt.runtime_parts`), so that a process that never imports JAX finds the same entries."""
-    local = (_cpu_features(), os.environ.get("XLA_FLAGS", ""))
-    parts = xrt.runtime_parts() if xrt.wanted() else None
-    if parts is not None:
-        return _digest(*parts, *local)
-    dev = jax.devices()[0]
-    return _key(jax.default_backend(), dev.device_kind, str(len(jax.devices())), *local)
-
-
-def signature(args) -> tuple:
-    """The argument signature an executable is specialised on (hashable, cheap)."""
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    # dtype objects, not their names: str(dtype) was most of this function's time, on every call of a fit
-    return tree, tuple((getattr(a, "shape", ()), a.dtype if hasattr(a, "dtype") else type(a).__name__,
-                        bool(getattr(a, "weak_type", False))) for a in leaves)
-
-
-def to_device(tree):
-    """``tree`` on the device for the compiled calls of one fit (JAX's arrays), or as it is where JAX is not
-    imported (brdffit.xrt copies each call's arguments: for one fit of ordinary size cheaper than JAX's import)."""
-    return tree if xrt.wanted() else jax.device_put(tree)
-
-
-#: runtime folders kept: this build's and the three used most recently (another environment, the last release)
-KEEP = 4
-
-
-def folder() -> str | None:
-    """This build's folder of executables: one per :func:`runtime_key`, so that old builds' entries can go."""
-    root = _cache_root()
-    return None if root is None else os.path.join(root, "executables", runtime_key()[:16])
+def exports_folder() -> str | None:
+    """This build's folder of exported modules, if brdffit's cache folder may be used."""
+    root = os.environ.get("BRDFFIT_EXPORTS")
+    root = root or (None if folder() is None else os.path.join(folder(), "exported"))
+    root = None if root is None else _own_folder(root)
+    return None if root is None else _own_folder(os.path.join(root, export_key()[:16]))
 
 
 _TOUCHED: set = set()
 
 
 def _touch(current: str) -> None:
-    """Mark this build's folder used (its mtime) once per process, and remove the folders of all but the KEEP - 1
-    other builds used last, and entries of the flat layout from before folders: the cache grew by every
-    executable of every brdffit and jax build (2.8 GB here).  A race with another process costs a recompile."""
+    """Mark this build's folder of modules used (its mtime) once per process, and remove the folders of all but
+    the KEEP - 1 other builds used last: every brdffit and jax build exports its own."""
     if current in _TOUCHED:
         return
     _TOUCHED.add(current)
     try:
         os.utime(current)
         parent = os.path.dirname(current)
-        entries = [e for e in os.scandir(parent) if e.path != current]
-        builds = sorted((e for e in entries if e.is_dir(follow_symlinks=False)), key=lambda e: e.stat().st_mtime,
-                        reverse=True)
-        for e in builds[KEEP - 1:]:
+        others = [e for e in os.scandir(parent) if e.path != current and e.is_dir(follow_symlinks=False)]
+        for e in sorted(others, key=lambda e: e.stat().st_mtime, reverse=True)[KEEP - 1:]:
             shutil.rmtree(e.path, ignore_errors=True)
-        for e in entries:
-            if e.is_file(follow_symlinks=False) and e.name.endswith(".bin"):
-                os.unlink(e.path)
     except OSError:
         pass
 
 
-#: exported StableHLO modules of the built-in models' fit functions, built at install (``python -m brdffit.prebuild``,
-#: run by scripts/setup.sh): portable (no CPU or device in their key), each serves every sample count
-EXPORTS = os.environ.get("BRDFFIT_EXPORTS") or str(Path(__file__).parent / "_exported")
 #: while :func:`building` runs: (function name, outcome, module file name) of each function prepared
 _BUILT: list | None = None
 
 
 @contextlib.contextmanager
 def building():
-    """Build mode: :meth:`cached.prepare` exports its function (symbolic leading axes) instead of compiling it.
-    Yields the list of (function name, outcome, module file name) it fills."""
+    """Build mode (:mod:`brdffit.prebuild`): :meth:`cached.prepare` exports its function instead of compiling
+    it.  Yields the list of (function name, outcome, module file name) it fills."""
     global _BUILT
     _BUILT = []
     try:
@@ -167,23 +199,6 @@ def exporting() -> bool:
     """Whether this process is building the exported modules (:func:`building`): every function a fit may call
     is prepared then, not only those its first start needs."""
     return _BUILT is not None
-
-
-@functools.lru_cache(maxsize=1)
-def export_key() -> str:
-    """What an exported module depends on: :func:`_key` alone (no device: StableHLO is portable)."""
-    return _key()
-
-
-#: run once before the first module is exported or read (a result type's serialization, registered with JAX)
-EXPORT_HOOKS: list = []
-_HOOKS_LOCK = threading.Lock()  # compile threads read modules too: none reads one before the hooks have run
-
-
-def _export_ready() -> None:
-    with _HOOKS_LOCK:
-        while EXPORT_HOOKS:
-            EXPORT_HOOKS.pop(0)()
 
 
 _POOL = None
@@ -199,13 +214,43 @@ def _pool():
     return _POOL
 
 
-#: XLA options every executable of brdffit's is compiled with, beside a function's own: the CPU backend's
-#: older loop emitters instead of its MLIR fusion emitters.  Measured (compile of a default fit's solve, scan
-#: and summary, one process each, alternating): cook_torrance 2.27 and 2.28 s against 1.12 and 1.29 s, ggx
-#: 3.03 and 3.04 s against 1.62 and 1.77 s, beckmann 3.33 and 3.91 s against 2.22 and 2.03 s; the warm runs of
-#: the executables are within noise of each other (docs/benchmarks.md, Cold start).  Part of the cache key
-#: (brdffit's source is).  Only CPU compiles get the CPU backend's options.
+#: XLA options every CPU compile of brdffit's gets, beside a function's own: the CPU backend's older loop
+#: emitters instead of its MLIR fusion emitters, which compiled a default fit's functions about twice as slowly
+#: here for the same run time (``benchmarks/cold_start.py``).  One that XLA does not know is dropped
+#: (:func:`compile_with`).
 COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_REFUSED: set = set()  # options the installed XLA refused
+
+
+def compile_with(lowered, options: dict | None):
+    """``lowered.compile(options)``; where XLA refuses the options (one it does not know), compiled without
+    the refused ones, with one warning, and those are not passed again."""
+    options = {k: v for k, v in (options or {}).items() if k not in _REFUSED}
+    if not options:
+        return lowered.compile()
+    try:
+        return lowered.compile(options)
+    except Exception as e:  # noqa: BLE001 - retried below; a failure without the options is raised from there
+        error = e
+    kept = {}
+    for k, v in options.items():  # find the ones XLA refuses (a compile of nothing would not tell)
+        try:
+            lowered.compile({**kept, k: v})
+            kept[k] = v
+        except Exception:  # noqa: BLE001
+            _REFUSED.add(k)
+    if not _REFUSED & set(options):
+        raise error
+    _warn_once(f"xla:{sorted(_REFUSED)}", f"XLA does not take the compile option(s) {', '.join(sorted(_REFUSED))} "
+                                          f"({' '.join(str(error).split())[:200]}): compiling without them")
+    return lowered.compile(kept or None)
+
+
+def signature(args) -> tuple:
+    """The argument signature an executable is specialised on (hashable, cheap)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return tree, tuple((getattr(a, "shape", ()), a.dtype if hasattr(a, "dtype") else type(a).__name__,
+                        bool(getattr(a, "weak_type", False))) for a in leaves)
 
 
 def _with_axis(shape, axis: int, size) -> tuple:
@@ -215,19 +260,23 @@ def _with_axis(shape, axis: int, size) -> tuple:
     return tuple(shape)
 
 
+def _shaped(args):
+    return jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
+        if hasattr(a, "shape") else a, args)
+
+
 class cached:
-    """A jitted function whose compiled executables persist on disk, one per argument signature.
+    """A jitted function compiled once per argument signature, its executables and modules kept on disk.
 
     Call it with positional arguments (pytrees of arrays).  :meth:`prepare`
-    starts loading or compiling the executable for some arguments in the
-    background, so that a command can get several ready at once (measured: a
-    first fit's three compilations overlap on two cores).  ``enabled=False``
-    (or no cache folder) leaves it a plain jitted function.  ``options`` are
-    XLA options for this function's compilation alone (part of its key).
+    starts compiling (or loading) the executable for some arguments in the
+    background, so that a command can get several ready at once (a first fit's
+    compilations overlap on two cores).  ``enabled=False`` (a user's own model)
+    exports nothing.  ``options`` are XLA options for this function alone.
     ``poly`` are the positions of the arguments whose leading axis (samples,
-    starts) may be any size, or (position, axis) for another axis: their exported
-    module (:mod:`brdffit.prebuild`) serves every size, and a first run compiles
-    it without tracing.
+    starts) may be any size, or (position, axis) for another axis: their
+    exported module serves every size.
     """
 
     def __init__(self, name: str, fn=None, enabled: bool = True, options: dict | None = None, poly: tuple = (),
@@ -240,133 +289,57 @@ class cached:
             self.name = f"{name}/xla:{sorted(options.items())}"
         self.options = {**COMPILE_OPTIONS, **(options or {})}
         self._calls: dict = {}
-        self._lite: dict = {}  # brdffit.xrt executables by their signature (None: not on disk)
         self._lock = threading.Lock()  # threads calling one new signature at once (a batch's halves) compile it once
         self._prepared: set = set()  # keys of prepare_once
 
     @property
     def fn(self):
-        """The jitted function (built on first use: building one imports JAX)."""
+        """The jitted function (built on first use)."""
         if self._fn is None:
             self._fn = self._build()
         return self._fn
 
     def __call__(self, *args):
-        call, out = self._lite_run(args)
-        return out if call is not None else self._jax_call(args)(*args)
+        return self.resolve(*args)(*args)
 
-    def _jax_call(self, args):
-        """JAX's executable for ``args``: from memory, from disk, or compiled."""
+    def resolve(self, *args):
+        """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
+        calls) skips the signature lookup of each call (measured 65 us a call)."""
         sig = signature(args)
         call = self._calls.get(sig)
         if call is None:
             with self._lock:
                 call = self._calls.get(sig)
                 if call is None:
-                    call = self._calls[sig] = self._load_or_compile(sig, args)
+                    call = self._calls[sig] = self._compile(self._lower(_shaped(args)))
         if not callable(call):  # a future from prepare()
             call = self._calls[sig] = call.result()
         return call
 
-    # --- without JAX: entries of brdffit.xrt beside the executables, for a process that has not imported it ---
-    def _lite_path(self, sig) -> str | None:
-        root = folder() if self.enabled else None
-        if root is None:
-            return None
-        key = hashlib.sha256(repr(("xrt", self.name, sig, runtime_key())).encode()).hexdigest()[:40]
-        return os.path.join(root, key + ".xrt")
-
-    def _lite_call(self, args):
-        sig = xrt.signature(args)
-        call = self._lite.get(sig, False)
-        if call is False:
-            path = self._lite_path(sig)
-            call = self._lite[sig] = xrt.load(path) if path is not None and os.path.exists(path) else None
-        elif call is not None and not callable(call):  # a future from prepare()
-            call = self._lite[sig] = call.result()
-        return call
-
-    def _lite_bad(self, args) -> bool:
-        """Whether this process found an xrt entry for ``args`` that it could not load."""
-        if not self._lite:
-            return False
-        sig = xrt.signature(args)
-        path = self._lite_path(sig)
-        return path is not None and self._lite.get(sig, False) is None and os.path.exists(path)
-
-    def _write_lite(self, compiled, args) -> None:
-        """Write the xrt entry of a freshly compiled executable (a loaded one, serialized again, would lack its
-        machine code: measured, XLA then fails on a missing function)."""
-        path = self._lite_path(xrt.signature(args))
-        blob = xrt.entry(compiled, args) if path is not None else None
-        if blob is not None:
-            from .atomic import write_bytes
-
-            try:
-                write_bytes(path, blob)
-            except OSError:  # a read-only cache: JAX serves later runs
-                pass
-
-    def _lite_run(self, args):
-        """brdffit.xrt's executable for ``args`` and its result, where JAX is not imported and one is on disk;
-        (None, None) where it cannot serve them (the caller goes to JAX)."""
-        if xrt.wanted() and self.enabled:
-            call = self._lite_call(args)
-            if call is not None:
-                try:
-                    return call, call(*args)
-                except Exception:  # noqa: BLE001 - arguments it does not take, a runtime that fails: JAX's turn
-                    self._lite[xrt.signature(args)] = None
-        return None, None
-
-    def lite(self, *args):
-        """brdffit.xrt's executable for arguments shaped like ``args``, tried once on ``args``, or None (the
-        caller goes to :meth:`resolve`)."""
-        return self._lite_run(args)[0]
-
-    def resolve(self, *args):
-        """The executable for arguments shaped like ``args``: a caller in a tight loop (MCMC's thousands of
-        calls) skips the signature lookup of each call (measured 65 us a call)."""
-        return self._jax_call(args)
-
     def prepare_once(self, key, make_args) -> None:
         """:meth:`prepare` of ``make_args()`` unless already asked for ``key`` (the caller's hashable name for
-        the arguments' shapes): making them and their signature, every warm fit, measured 0.1 ms of 4.8.  A
-        build (:func:`building`) prepares every time: each build reports each module."""
+        the arguments' shapes).  A build (:func:`building`) prepares every time: each build reports each module."""
         if key not in self._prepared or exporting():
             self._prepared.add(key)
             self.prepare(*make_args())
 
     def prepare(self, *args) -> None:
-        """Start getting the executable for arguments shaped like ``args`` ready, in the background."""
-        if xrt.wanted() and self.enabled and not exporting():
-            sig = xrt.signature(args)
-            if sig in self._lite:
-                return
-            path = self._lite_path(sig)
-            if path is not None and os.path.exists(path):
-                self._lite[sig] = _pool().submit(xrt.load, path)
-                return
+        """Start getting the executable for arguments shaped like ``args`` ready, in the background: lowered
+        here (Python holds the GIL), compiled or loaded there (XLA: two at a time)."""
         sig = signature(args)
-        # a build exports every function it is asked for, whatever this process has compiled already (a test
-        # process that had fitted the same shapes reported nothing for them)
-        if sig not in self._calls or exporting():
-            shaped = jax.tree_util.tree_map(
-                lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=getattr(a, "weak_type", False))
-                if hasattr(a, "shape") else a, args)
-            if exporting():
-                self._export(shaped)
-                return
-            path = self._path(sig)
-            if path is not None and os.path.exists(path):
-                self._calls[sig] = _pool().submit(self._load_or_compile, sig, shaped, True)
-            else:  # trace and lower here (Python: the GIL), compile there (XLA: two at a time)
-                lowered = self._lower(shaped)
-                self._calls[sig] = _pool().submit(self._compile_for, lowered, path, shaped)
+        if exporting():
+            self._export(_shaped(args), report=True)
+        elif sig not in self._calls:
+            self._calls[sig] = _pool().submit(self._compile, self._lower(_shaped(args)))
 
-    # --- exported modules: a first run lowers the module built at install instead of tracing the function ---
+    def _compile(self, lowered):
+        cpu = jax.default_backend() == "cpu"
+        return compile_with(lowered, {k: v for k, v in self.options.items() if cpu or not k.startswith("xla_cpu_")})
+
+    # --- exported modules: a later process lowers the stored module instead of tracing the function ---
     def _export_path(self, args) -> str | None:
-        if not self.poly or not self.enabled:
+        root = exports_folder() if self.poly and self.enabled else None
+        if root is None:
             return None
         sig = []
         for i, a in enumerate(args):
@@ -375,39 +348,41 @@ class cached:
             dtypes = [str(getattr(x, "dtype", type(x).__name__)) for x in leaves]
             sig.append((str(tree), tuple((_with_axis(sh, self.poly[i], "*") if i in self.poly and sh else sh, dt)
                                          for sh, dt in zip(shapes, dtypes))))
-        key = hashlib.sha256(repr((self.name, tuple(sig), export_key())).encode()).hexdigest()[:40]
-        return os.path.join(EXPORTS, key + ".stablehlo")
+        key = hashlib.sha256(repr((self.name, tuple(sig))).encode()).hexdigest()[:40]
+        return os.path.join(root, key + ".stablehlo")
 
     def _lower(self, args):
-        """``self.fn`` lowered for ``args`` (arrays or shapes): from its exported module where one was built
-        for this brdffit and jax (tracing skipped: 0.3-1 s a function), else traced."""
-        path = self._export_path(args)
-        if path is not None and os.path.exists(path):
-            try:
-                from jax import export
-
-                _export_ready()
-                with open(path, "rb") as f:
-                    exported = export.deserialize(bytearray(f.read()))
-                return jax.jit(exported.call).lower(*args)
-            except Exception:  # noqa: BLE001 - stale, truncated or not matching: traced as usual
-                pass
+        """``self.fn`` lowered for ``args`` (shapes): from its exported module, made first where it is missing
+        (its symbolic trace replaces the concrete one), or traced where the function cannot be exported."""
+        exported = self._export(args)
+        if exported is not None:
+            return jax.jit(exported.call).lower(*args)
         return self.fn.lower(*args)
 
-    def _export(self, shaped) -> None:
-        """Trace with symbolic leading axes for the ``poly`` arguments and write the module (build mode)."""
-        path = self._export_path(shaped)
-        if path is None:
-            return
-        file = os.path.basename(path)
-        if os.path.exists(path):
-            _BUILT.append((self.name, "current", file))
-            return
+    def _export(self, shaped, report: bool = False):
+        """The exported module of this function for arguments shaped like ``shaped``: read from its file, else
+        traced with symbolic axes and written; None where there is no folder or it cannot be exported."""
         from jax import export
 
         from .atomic import write_bytes
 
-        _export_ready()
+        path = self._export_path(shaped)
+        if path is None:
+            return None
+        _touch(os.path.dirname(path))
+        file = os.path.basename(path)
+        if os.path.exists(path + ".none"):  # a function that needs concrete sizes: traced at every first use
+            return None
+        try:
+            with open(path, "rb") as f:
+                exported = export.deserialize(bytearray(f.read()))
+            if report:
+                _BUILT.append((self.name, "current", file))
+            return exported
+        except FileNotFoundError:
+            pass
+        except Exception:  # noqa: BLE001 - truncated or of another format: made again below
+            pass
         dims = dict(zip(self.poly, export.symbolic_shape(", ".join(f"a{i}" for i in self.poly))))  # one scope
         args = []
         for i, a in enumerate(shaped):
@@ -417,76 +392,28 @@ class cached:
                     if getattr(x, "shape", ()) else x, a)
             args.append(a)
         try:
-            blob = export.export(self.fn, platforms=["cpu"])(*args).serialize()
-        except Exception as e:  # noqa: BLE001 - a function that needs concrete sizes: first runs trace it
-            _BUILT.append((self.name, f"not exported: {type(e).__name__}", file))
-            return
-        os.makedirs(EXPORTS, exist_ok=True)
-        write_bytes(path, bytes(blob))
-        _BUILT.append((self.name, "exported", file))
-
-    def _path(self, sig) -> str | None:
-        root = folder() if self.enabled else None
-        if root is None:
+            exported = export.export(self.fn, platforms=[jax.default_backend()])(*args)
+            blob = exported.serialize()
+        except Exception as e:  # noqa: BLE001 - a function that needs concrete sizes: traced as it is
+            with contextlib.suppress(OSError):
+                write_bytes(path + ".none", b"")
+            if report:
+                _BUILT.append((self.name, f"not exported: {type(e).__name__}", file))
             return None
-        key = hashlib.sha256(repr((self.name, str(sig[0]), sig[1], runtime_key())).encode()).hexdigest()[:40]
-        return os.path.join(root, key + ".bin")
-
-    def _load_or_compile(self, sig, args, ahead: bool = False):
-        path = self._path(sig)
-        if path is None:
-            return self._lower(args).compile(self._xla_options())
-        from jax.experimental import serialize_executable as se
-
-        if self._lite_bad(args):  # its xrt entry is corrupt: compiled again to write both (a loaded executable,
-            return self._compile_for(self._lower(args), path, args)  # serialized again, lacks its machine code)
-        try:
-            with open(path, "rb") as f:
-                payload, in_tree, out_tree, lapack = pickle.loads(f.read())
-            if lapack:  # its LAPACK kernels are registered when lowering would have run: do it now
-                from jax._src.lax import linalg
-
-                linalg.initialize_lapack()
-            loaded = se.deserialize_and_load(payload, in_tree, out_tree)
-            _touch(os.path.dirname(path))
-            return loaded
-        except FileNotFoundError:
-            pass
-        except Exception:  # noqa: BLE001 - truncated, corrupt, or from another build: replaced below
-            pass
-        return self._compile_for(self._lower(args), path, args)
-
-    def _xla_options(self) -> dict | None:
-        cpu = jax.default_backend() == "cpu"
-        return {k: v for k, v in self.options.items() if cpu or not k.startswith("xla_cpu_")} or None
-
-    def _compile_for(self, lowered, path, args):
-        """Compile, and keep the executable at ``path`` (None: nowhere) and its entry for brdffit.xrt beside it."""
-        compiled = lowered.compile(self._xla_options())
-        if path is not None:
-            try:
-                from jax.experimental import serialize_executable as se
-
-                from .atomic import write_bytes
-
-                os.makedirs(os.path.dirname(path), exist_ok=True)
-                lapack = "lapack" in compiled.as_text()
-                write_bytes(path, pickle.dumps((*se.serialize(compiled), lapack), protocol=pickle.HIGHEST_PROTOCOL))
-                _touch(os.path.dirname(path))
-                if not lapack:
-                    self._write_lite(compiled, args)
-            except Exception:  # noqa: BLE001 - a read-only folder or an executable that cannot serialize: no cache
-                pass
-        return compiled
+        with contextlib.suppress(OSError):  # a full disk: the next process exports it again
+            write_bytes(path, bytes(blob))
+        if report:
+            _BUILT.append((self.name, "exported", file))
+        return exported
 
 
 def jit(name: str, static_argnames=(), enabled=lambda static: True):
-    """``functools.partial(jax.jit, static_argnames=...)`` with executables kept on disk.
+    """``functools.partial(jax.jit, static_argnames=...)`` compiled through :class:`cached`.
 
     Each combination of static arguments is its own :class:`cached` function,
     named by ``name`` and the static values (a model by its name); ``enabled``
-    (static dict -> bool) says which combinations may be cached by name
-    (e.g. only built-in models).  Dynamic arguments are positional.
+    (static dict -> bool) says which combinations may be kept by name (e.g.
+    only built-in models).  Dynamic arguments are positional.
     """
     def wrap(fn):
         table: dict = {}

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._deferred import jnp
+import jax.numpy as jnp
 from .safe import clamp01, safe_sqrt
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from ._deferred import jnp
+import jax.numpy as jnp
 from .safe import safe_sqrt
 
 #: Floor of the cosines that appear in denominators (theta = 89.99999 deg).

@@ -32,7 +32,8 @@ import time
 
 import numpy as np
 
-from ._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from .aot import cached
 from .errors import BrdfError, OptionError
 from .fitting.api import whole
@@ -192,11 +193,11 @@ class _Problem:
                            for _ in range(n))
         self.noise_scale = noise_scale
         self.x_fit = np.asarray(fit_result.x, float)
-        # host arrays while JAX is not imported (a warm CLI run: the cached executables run through brdffit.xrt)
-        self.d, self.s0, self.n_used = prepare_data(samples, "wls"), np.float64(1.0), np.int64(samples.mask.sum())
-        self._host = True
-        if samples.sigma is None:  # the residuals' scale at the optimum (JAX: the residual function is traced here)
-            self._on_device()
+        # the data on the device once, and the scalars weak-typed, as the executables are compiled for
+        self.d = {k: jnp.asarray(v) for k, v in prepare_data(samples, "wls").items()}
+        self.n_used = jnp.asarray(int(samples.mask.sum()))
+        self.s0 = jnp.asarray(1.0)
+        if samples.sigma is None:  # the residuals' scale at the optimum
             r = np.asarray(residuals(self.spec, jnp.asarray(self.x_fit), self.d))
             self.s0 = jnp.asarray(math.sqrt(max(r @ r, 1e-300) / max(int(self.n_used) - self.layout.size, 1)))
         self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
@@ -209,25 +210,8 @@ class _Problem:
         thetas = np.asarray(thetas, float)
         call = self._calls.get(thetas.shape)  # emcee asks for all walkers once, then for each half
         if call is None:
-            call = self._calls[thetas.shape] = self._resolve(thetas)
+            call = self._calls[thetas.shape] = self.fn.resolve(thetas, self.d, self.s0, self.n_used)
         return np.asarray(call(thetas, self.d, self.s0, self.n_used))
-
-    def _resolve(self, thetas):
-        """The executable for walkers shaped like ``thetas``: brdffit.xrt's where JAX is not imported and the
-        executable is on disk (JAX's import was 0.5 s of a 4 s ``--mcmc``), else JAX's, with the data moved to
-        the device once and the scalars weak-typed as they are compiled."""
-        lite = self.fn.lite(thetas, self.d, self.s0, self.n_used) if self._host else None
-        if lite is not None:
-            return lite
-        self._on_device()
-        return self.fn.resolve(thetas, self.d, self.s0, self.n_used)
-
-    def _on_device(self):
-        """The data on the device, once, and the scalars weak-typed, as JAX's executables are compiled for."""
-        if self._host:
-            self.d = {k: jnp.asarray(v) for k, v in self.d.items()}
-            self.s0, self.n_used = jnp.asarray(float(self.s0)), jnp.asarray(int(self.n_used))
-            self._host = False
 
     def initial_ball(self, walkers, rng):
         """Walkers in a small ball about the optimum, strictly inside the bounds."""

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import math
 
-from ._deferred import jnp, jsp_special
+import jax.numpy as jnp
+import jax.scipy.special as jsp_special
 from .geometry import Local
 from .safe import safe_exp_neg, safe_sqrt, tiny
 

@@ -22,7 +22,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from . import fresnel, microfacet
-from ._deferred import jnp
+import jax.numpy as jnp
 from .errors import BrdfError
 from .geometry import Local, local_frame
 from .safe import safe_div, safe_exp_neg, safe_pow

@@ -8,7 +8,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._deferred import jnp
+import jax.numpy as jnp
 from .errors import BrdfError
 from .models import Model, as_param_arrays, get_model
 

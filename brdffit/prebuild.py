@@ -1,18 +1,17 @@
-"""Build the exported StableHLO modules of the built-in models' fit functions, once, at install.
+"""Export the built-in models' fit functions ahead of their first use (optional).
 
-``python -m brdffit.prebuild`` (``scripts/setup.sh`` runs it) sets up, for every
-built-in model and sum of :mod:`brdffit.sweep`, with 1 and 3 channels, what a
-default fit prepares first (the scan, the solve from one start, the summary, and
-the same for a surrogate) with :mod:`brdffit.aot` in build mode: each function
-is exported with symbolic sample and start counts instead of being compiled.  A
-first fit then lowers the stored module instead of tracing the function (see
-:mod:`brdffit.aot`).  About 1.5 minutes on 2 cores the first time; a second when
-every module is current.
+A fit exports the functions it needs the first time it runs them (see
+:mod:`brdffit.aot`); ``python -m brdffit.prebuild [MODEL ...]`` does it ahead of
+time for the given models (all built-in models and sums of :mod:`brdffit.sweep`
+by default), with 1 and 3 channels: what a default fit prepares first (the scan,
+the solve from one start, the summary, and the same for a surrogate), each with
+symbolic sample and start counts.  For an image or a shared machine that should
+have every first fit trace nothing; about 2 minutes on 2 cores for every model,
+a second when every module is current.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 
@@ -23,8 +22,8 @@ from . import aot
 
 def build(models=None, channels=(1, 3), report=None) -> list:
     """Export the functions a default fit of each built-in model (and sum of brdffit.sweep) calls first, for 1
-    and 3 channels, into ``aot.EXPORTS``; existing modules are kept, and after a whole build the modules of
-    other builds removed.  Returns (function, outcome) pairs."""
+    and 3 channels, into :func:`brdffit.aot.exports_folder`; existing modules are kept.  Returns (function,
+    outcome) pairs."""
     from .fitting.api import method_for
     from .fitting.problem import Spec, prepare_data
     from .fitting.search import prepare
@@ -50,15 +49,6 @@ def build(models=None, channels=(1, 3), report=None) -> list:
                     built.append((f"{name}/{c}", f"not exported: {type(e).__name__}: {e}", None))
                 if report is not None:
                     report(name, c)
-    kept = {file for _, how, file in built if how in ("exported", "current")}
-    if models is None and kept:  # a whole build: modules of other brdffit or jax builds go (not when this
-        # environment could export nothing: a Python without JAX run in the source tree removed every module)
-        try:
-            for e in os.scandir(aot.EXPORTS):
-                if e.name.endswith(".stablehlo") and e.name not in kept:
-                    os.unlink(e.path)
-        except OSError:
-            pass
     return [(name, how) for name, how, _ in built]
 
 
@@ -66,12 +56,16 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     t0 = time.perf_counter()
     verbose = "-v" in argv
-    done = build(report=(lambda m, c: print(f"  {m} ({c} channel{'s' if c > 1 else ''})", flush=True))
+    models = [a for a in argv if not a.startswith("-")] or None
+    if aot.exports_folder() is None:
+        print("brdffit: error: no cache folder of your own to export into (see BRDFFIT_CACHE_DIR)", file=sys.stderr)
+        return 1
+    done = build(models, report=(lambda m, c: print(f"  {m} ({c} channel{'s' if c > 1 else ''})", flush=True))
                  if verbose else None)
     made = sum(1 for _, how in done if how == "exported")
     kept = sum(1 for _, how in done if how == "current")
     print(f"brdffit: {made} exported modules built, {kept} current, in {time.perf_counter() - t0:.0f} s "
-          f"({aot.EXPORTS}); {len(done) - made - kept} functions left to trace at first use", flush=True)
+          f"({aot.exports_folder()}); {len(done) - made - kept} functions left to trace at first use", flush=True)
     for name, how in done:
         if how not in ("exported", "current") and verbose:
             print(f"  {name}: {how}")
@@ -82,5 +76,5 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # python -m brdffit.prebuild (scripts/setup.sh runs it)
+if __name__ == "__main__":  # python -m brdffit.prebuild
     sys.exit(main())

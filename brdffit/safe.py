@@ -13,7 +13,7 @@ zero, and ``0 * inf`` is NaN.
 
 from __future__ import annotations
 
-from ._deferred import jnp
+import jax.numpy as jnp
 
 #: Smallest cosine treated as above the horizon. Below it the BRDF is 0.
 COS_EPS = 1e-12

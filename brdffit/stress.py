@@ -21,7 +21,8 @@ import math
 
 import numpy as np
 
-from ._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from .angles import to_angles, to_dirs
 from .models import Model, get_model, list_models
 from .params import Layout

@@ -12,6 +12,3 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install -q -e ".[test]"
     touch "$stamp"
 fi
-# exported StableHLO modules of every built-in model's fit functions (brdffit/_exported/, about 1.5 minutes the
-# first time, a second when current): a first fit compiles them without tracing; stale ones are replaced
-.venv/bin/python -m brdffit.prebuild || echo "brdffit: the exported modules were not built: first fits trace their functions" >&2

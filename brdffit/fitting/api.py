@@ -12,9 +12,9 @@ import math
 import time
 from typing import Mapping, Sequence
 
+import jax
 import numpy as np
 
-from ..aot import to_device
 from ..errors import OptionError
 from ..models import Model, as_param_arrays, get_model
 from ..params import broadcast_channels
@@ -209,7 +209,7 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
         d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
         # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a
         # call for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
-        d = to_device(d_host)
+        d = jax.device_put(d_host)
     if searched:
         prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps, profile)
     summ = None

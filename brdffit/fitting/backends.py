@@ -12,7 +12,8 @@ import functools
 
 import numpy as np
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from .problem import Spec, residuals
 from .solution import RESULTS, Solution
 

@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .._deferred import jax
+import jax
 from ..errors import BrdfError
 from ..models import Model, get_model
 from ..results import FitResult

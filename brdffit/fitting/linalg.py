@@ -13,7 +13,8 @@ register LAPACK's kernels (0.1 s of a cold start).
 
 from __future__ import annotations
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 
 #: smallest pivot^2 of the Cholesky factor: a direction the data do not determine gets a huge, finite variance
 PIVOT = 1e-300

@@ -22,7 +22,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from .linalg import spd_solve
 from .solution import RESULTS, Solution
 

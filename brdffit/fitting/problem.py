@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from .._deferred import jnp
+import jax.numpy as jnp
 from ..errors import BrdfError, OptionError
 from ..models import Model, is_builtin
 from ..params import Layout

@@ -42,7 +42,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import sys
 
 import numpy as np
 
@@ -150,7 +149,7 @@ def _row_shapes(d: dict) -> dict:
     n = np.shape(d["y"])[0]
     if n <= SCAN_ROWS:
         return d
-    # zero-stride arrays stand for the shapes (no memory, and no JAX: brdffit.xrt keys on shape and dtype alone)
+    # zero-stride arrays stand for the shapes (no memory: the executables are keyed on shape and dtype alone)
     return {k: (np.broadcast_to(np.zeros((), np.asarray(v).dtype), (SCAN_ROWS,) + np.shape(v)[1:]) if np.ndim(v)
                 else v) for k, v in d.items()}
 
@@ -568,16 +567,9 @@ def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit,
 
 def profile_path(spec: Spec, method: str | None, n_extra: int = 0) -> bool:
     """Whether a default fit runs :func:`search_profile`: an exact profile (:func:`exact_profile`) solved by
-    variable projection from the scan's best point alone (no starts of the user's), in a process that has
-    imported JAX already (a warm one).
-
-    A one-shot process (JAX not imported: :mod:`brdffit.xrt`, or JAX's import still to come) is dominated by
-    loading or compiling its executables, not by the host's work between calls: it gets the search's three
-    smaller ones side by side instead (measured, a second ``brdffit fit`` of red_plastic: 0.36-0.43 s against
-    0.43-0.50 s with the one call; the first, cache empty, 2.0-2.6 against 2.4-2.8 s), and its result is the
-    same bit for bit on either runtime."""
-    return (exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra
-            and "jax" in sys.modules)
+    variable projection from the scan's best point alone (no starts of the user's).  Its scan, solve and
+    summary are one compiled call: the host's work between three calls was a third of a warm fit."""
+    return exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra
 
 
 @functools.lru_cache(maxsize=None)

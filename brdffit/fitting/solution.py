@@ -12,7 +12,7 @@ from __future__ import annotations
 import enum
 from typing import Any, NamedTuple
 
-from ..aot import EXPORT_HOOKS
+from jax import export
 
 
 class RESULTS(enum.IntEnum):
@@ -64,14 +64,8 @@ class Solution(NamedTuple):
     result: Any
 
 
-def _register_for_export() -> None:
-    """Exported modules (brdffit.aot) return Solutions: jax.export must know how to write the tuple."""
-    from jax import export
-
-    try:
-        export.register_namedtuple_serialization(Solution, serialized_name="brdffit.Solution")
-    except ValueError:  # registered already (a reload)
-        pass
-
-
-EXPORT_HOOKS.append(_register_for_export)  # run before a module is exported or read: it needs JAX
+# exported modules (brdffit.aot) return Solutions: jax.export must know how to write the tuple
+try:
+    export.register_namedtuple_serialization(Solution, serialized_name="brdffit.Solution")
+except ValueError:  # registered already (a reload)
+    pass

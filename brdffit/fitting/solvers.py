@@ -23,7 +23,8 @@ import threading
 
 import numpy as np
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from ..aot import cached
 from ..models import is_builtin
 from . import varpro

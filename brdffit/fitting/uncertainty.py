@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from . import varpro
 from .linalg import spd_inverse
 from .lm import channel_sums_to_flat, jacobian_rows, normal_equations

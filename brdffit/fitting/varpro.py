@@ -20,7 +20,8 @@ import itertools
 
 import numpy as np
 
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from .linalg import cho_solve, cholesky
 from .problem import LINEAR_LOSSES, Spec
 

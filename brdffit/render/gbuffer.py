@@ -31,7 +31,8 @@ from typing import Mapping
 import numpy as np
 
 from .. import aot
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from ..errors import BrdfError
 from ..models import Model, get_model
 from . import raster

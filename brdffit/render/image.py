@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from .. import aot
-from .._deferred import jnp
+import jax.numpy as jnp
 from ..atomic import atomic_path
 from ..errors import BrdfError
 from ._compile import counted

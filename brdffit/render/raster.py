@@ -49,7 +49,8 @@ import math
 import numpy as np
 
 from .. import aot
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from ._compile import counted
 from .scene import Camera, Mesh, Plane, Sphere
 

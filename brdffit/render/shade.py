@@ -36,7 +36,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .. import aot
-from .._deferred import jax, jnp
+import jax
+import jax.numpy as jnp
 from ..errors import BrdfError
 from ..models import Model, as_param_arrays, get_model, is_builtin
 from ._compile import counted
