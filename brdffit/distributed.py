@@ -32,7 +32,8 @@ from typing import Callable, Sequence
 
 def local_cluster(workers: int, max_memory=None):
     """A Dask client on a local cluster of ``workers`` processes of one thread each; their memory is estimated
-    first (:func:`~brdffit.resources.worker_bytes`: 1,000 workers started for minutes and then failed)."""
+    first (:func:`~brdffit.resources.worker_bytes`), so that too many for the machine are refused at once rather than
+    started for minutes and then failing."""
     from .fitting.api import whole
     from .resources import check, worker_bytes
 

@@ -40,7 +40,7 @@ def conductor(eta, k, cos):
     q = 4.0 * e2 * k2
     a2pb2 = safe_sqrt(t0 * t0 + q)
     # a^2 = (a2pb2 + t0) / 2, written without cancellation where t0 < 0 (= q / (2 (a2pb2 - t0))): as a sum it
-    # rounds to either side of 0 at k = 0, and XLA, which may evaluate it twice, then took both sides of
+    # rounds to either side of 0 at k = 0, and XLA, which may evaluate it twice, can then take both sides of
     # safe_sqrt's mask at once (a = 1 instead of 0 under jit, F < 0 at eta 0.01, k 0)
     neg = t0 < 0
     den = jnp.where(neg, a2pb2 - t0, 1.0)

@@ -150,7 +150,7 @@ def merl_weights() -> np.ndarray:
     (Rusinkiewicz 1998), in sr^2, the same for centre and edge positions.  They
     sum to 8 pi^2 over the grid and to about (2 pi)^2 over the bins above the
     horizon.  Weighting residuals by them turns a sum over bins into an
-    integral over directions: the warped theta_h grid no longer over-counts the
+    integral over directions: the warped theta_h grid does not over-count the
     specular peak.
     """
     return _merl_weights().copy()

@@ -556,7 +556,7 @@ def get_model(name: str | Model) -> Model:
     """The model called ``name``; ``a+b+c`` builds a sum of lobes."""
     if isinstance(name, Model):
         return name
-    if not isinstance(name, str):  # a list of models (for fit_batch) or a number raised AttributeError
+    if not isinstance(name, str):  # a list of models (for fit_batch) or a number: this message, not an AttributeError
         raise BrdfError(f"a model is a name such as 'cook_torrance' or a Model, not {name!r}")
     return _get_model(name.strip())
 
@@ -619,7 +619,7 @@ def check_channel_counts(params: Mapping, n_channels: int) -> None:
 
 
 # =====================================================================================================
-# --- the renderers' own BRDFs (issue #16): fitted with these, an export evaluates the same f ---------
+# --- the renderers' own BRDFs: fitted with these, an export evaluates the same f ---------------------
 # =====================================================================================================
 # Each model below is a renderer's BRDF as that renderer evaluates it, so that `brdffit export` writes a
 # material the renderer reproduces exactly (tests/test_export.py compares with Mitsuba itself).  Models of

@@ -55,8 +55,8 @@ def parse_size(text) -> int:
     return int(value)
 
 
-#: seconds a reading of :func:`available` is used again: a loop of small fits read /proc and the cgroup's files
-#: for every one of them (measured 0.14 ms of a 4.8 ms warm fit)
+#: seconds a reading of :func:`available` is used again: reading /proc and the cgroup's files costs 0.14 ms of a
+#: 4.8 ms warm fit (measured), which a loop of small fits would otherwise pay for every one of them
 FRESH = 0.5
 _READ: list = [-math.inf, 0]
 

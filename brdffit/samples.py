@@ -53,7 +53,7 @@ class SampleSet:
         c = values.shape[1]
         channels = tuple(self.channels)
         if len(channels) != c:
-            if channels != ("value",):  # names given for another count: were silently replaced by 0, 1, 2...
+            if channels != ("value",):  # names given for another count: an error, not silently replaced by 0, 1, 2...
                 raise BrdfError(f"sample set: {len(channels)} channel names {', '.join(map(str, channels))} for "
                                 f"{c} value columns")
             channels = ("value",) if c == 1 else tuple(str(i) for i in range(c))
@@ -106,7 +106,7 @@ UNIT = 1e-6
 
 def _check(wi, wo, values, sigma, mask, weights) -> None:
     """What every reader checks of its file, checked of a set built from arrays too (a user's directions of
-    length 2, or NaN, gave a fit that said only "does not explain the data"; a negative sigma, identifiability
+    length 2, or NaN, would give a fit that says only "does not explain the data"; a negative sigma, identifiability
     words).  The first bad row is named, counted from 0."""
     for name, w in (("wi", wi), ("wo", wo)):
         length = np.sqrt(np.einsum("ij,ij->i", w, w))

@@ -6,7 +6,7 @@ worse than that of the true parameters, which are a feasible point, within a
 tolerance far below the noise (:data:`SLACK`).  A fit that is not right is a
 *false minimum*; if it also says ``converged`` with no warning it is *silent*.
 
-The regimes (issue "Right by default"): roughness / alpha 0.01-0.9, exponents
+The regimes: roughness / alpha 0.01-0.9, exponents
 5-5,000, eta 0.05-3 and k 0.5-8, kd 0-0.9, anisotropy ratios up to 10, noise
 0.5-5%, geometries ``gonio``, ``inplane`` (isotropic models: the only ones it
 identifies), ``hemisphere``, sparse hemisphere sets of 100-300 samples and

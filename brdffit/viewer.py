@@ -20,7 +20,7 @@ kernel) the first mark schedules one :meth:`Viewer.flush` ``coalesce_s`` (20 ms)
 ``loop.call_later``; the marks that arrive before it runs do nothing more, and the flush reads the
 controls' latest values.  The delay matters: the kernel handles one widget message per turn of the
 loop, so a flush scheduled for the next turn (``call_soon``) would render every message of a drag
-that queued up during the previous frame (measured: 8 queued updates drew 8 frames; with the delay,
+that queued up during the previous frame (measured: 8 queued updates draw 8 frames; with the delay,
 one).  So at most one frame is pending and no stale frame is ever drawn.
 The slice plot (about 0.1 s of matplotlib, against about 30 ms for a 512x512 frame) is redrawn
 only when the material, the comparison or the slice angle changed, and in a later turn than the

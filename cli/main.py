@@ -78,7 +78,7 @@ _NEGATIVE = re.compile(r"^-(\d|\.\d)\S*$")
 
 def values_of_flags(argv: list[str]) -> list[str]:
     """``--eye -1,0,3`` as ``--eye=-1,0,3`` (and ``-p -1`` as ``-p-1``): argparse reads a token that starts
-    with '-' and is not a plain negative number as a flag, so negative coordinates were "expected one
+    with '-' and is not a plain negative number as a flag, so negative coordinates would fail as "expected one
     argument".  Nothing after ``--`` is touched."""
     cut = argv.index("--") if "--" in argv else len(argv)
     out: list[str] = []

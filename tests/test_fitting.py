@@ -476,7 +476,7 @@ def test_a_one_parameter_profile_is_fitted_in_one_compiled_call_as_the_search_wo
     spec = Spec(brdffit.get_model("cook_torrance"), 3, "wls")
     assert S.profile_path(spec, "varpro") and not S.profile_path(spec, "lm") and not S.profile_path(spec, None, 1)
     d_host = prepare_data(s, "wls")
-    d = api.to_device(d_host)
+    d = jax.device_put(d_host)
     general = S.search(spec, s, d_host, d, 0, 200, None, "varpro")
     summ = summary_fn(spec)(np.asarray(general.x), d, np.asarray(sigma))
     np.testing.assert_allclose(r.x, general.x, rtol=1e-9, atol=1e-12)

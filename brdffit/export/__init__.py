@@ -18,7 +18,7 @@ and returned (:class:`ExportResult`).  ``docs/export.md`` lists the mappings.
 
 The formats' own modules: :mod:`.mitsuba`, :mod:`.gltf`, :mod:`.mtlx`, :mod:`.arviz`.  Every file is
 written atomically; outputs are named ``OUT`` plus, per format, the side files :attr:`ExportResult.files`
-lists (texture maps of spatially varying fits will join them there).
+lists.
 """
 
 from __future__ import annotations

@@ -50,8 +50,8 @@ def check_node(node: str) -> str:
 
 def check_name(name: str) -> str:
     """A material name MaterialX keeps as given: letters, digits and ``_`` (and ``:``), not empty.  Checked
-    before any work: a bad one was rejected only after the nearest-target fit, by a validation message that
-    quoted the whole document, and an empty one was written as ``node1``."""
+    before any work, so that a bad one is refused at once, not after the nearest-target fit by a validation
+    message that quotes the whole document, and an empty one is not written as ``node1``."""
     fixed = _mx().createValidName(name)
     if not name or fixed != name:
         hint = f" (for example '{fixed}')" if fixed.strip("_") else ""

@@ -36,9 +36,9 @@ LAMBDA_MAX = 1e16
 STATIONARY = 1e-5
 #: a cost-reduction stop where the Gauss-Newton model at the point still promises more than this fraction of the
 #: cost is creeping, not converged (a heavily damped step along a flat ridge): the damping is reset, at most
-#: RESETS times.  Once was not enough: ward on goniometer data that determine ks and alpha_y only in combination
-#: (the sweep's ward/gonio/4) stopped after one reset at alpha_y 1.1e-4, chi-square 1771 against the truth's
-#: 1723, or reached its bound at 1e-4 (1720), by the rounding of the solve's sums; with three it reached the bound
+#: RESETS times.  One is not enough: ward on goniometer data that determine ks and alpha_y only in combination
+#: (the sweep's ward/gonio/4) stops after one reset at alpha_y 1.1e-4, chi-square 1771 against the truth's
+#: 1723, or reaches its bound at 1e-4 (1720), by the rounding of the solve's sums; with three it reaches the bound
 RIDGE = 1e-6
 RESETS = 3
 #: at most this many rows take their sums as elementwise products (:func:`normal_equations`), not a matrix product
@@ -83,21 +83,22 @@ def normal_equations(rows, groups=None):
     Compressed, the sums are taken per channel over the G tangents, (G + Q)^2 M products instead of
     (P + Q)^2 M, and the P columns' sums assembled from them: the column of entry j is its group's tangent in
     the channels of its mask, so [J'J]_jk = sum_c mask_j[c] mask_k[c] S_c[group_j, group_k].  The
-    sums are one matrix product (a separate reduction over 30,000 residuals measured about as costly, 0.07-0.1 ms
-    on the CPU, where it was not fused with the rows' computation), except for at most :data:`SUMS` uncompressed
+    sums are one matrix product (a separate reduction over 30,000 residuals measures about as costly, 0.07-0.1 ms
+    on the CPU, where it is not fused with the rows' computation), except for at most :data:`SUMS` uncompressed
     rows, whose few products and sums XLA fuses into that computation.
     """
     if groups is None:
         if rows.shape[0] <= SUMS:
             # a few rows (a projected solve: the residual and 1-2 shape tangents): XLA fuses the products and
             # their sums into the computation of the rows, one pass with nothing materialised, where the matrix
-            # product materialised the rows twice and a transposed copy (measured, varpro solves on 10,000 x 3:
-            # cook_torrance 4.4 -> 2.4-2.7 ms, ggx 8.0-12.3 -> 5.7, ward 5.7 -> 4.1-4.9, blinn_phong 4.0-4.8 ->
-            # 2.0-2.1; grouped rows and more rows measured slower so; a barrier here took most of the gain)
+            # product materialises the rows twice and a transposed copy (measured, varpro solves on 10,000 x 3,
+            # product against these sums: cook_torrance 4.4 against 2.4-2.7 ms, ggx 8.0-12.3 against 5.7, ward 5.7
+            # against 4.1-4.9, blinn_phong 4.0-4.8 against 2.0-2.1; grouped rows and more rows measure slower so;
+            # a barrier here costs most of the gain)
             q = rows.shape[0]
             s = {(a, b): jnp.sum(rows[a] * rows[b]) for a in range(q) for b in range(a, q)}
             return jnp.stack([jnp.stack([s[min(a, b), max(a, b)] for b in range(q)]) for a in range(q)])
-        # materialised once: without the barrier XLA computed the rows twice, for the product and for its
+        # materialised once: without the barrier XLA computes the rows twice, for the product and for its
         # transpose (two fusions of the whole model; cook_torrance's solve 7.1-7.3 ms, with it 5.9-6.1)
         rows = jax.lax.optimization_barrier(rows.reshape(rows.shape[0], -1))
         return rows @ rows.T
@@ -106,7 +107,7 @@ def normal_equations(rows, groups=None):
     g = len(groups[0])
     q = rows.shape[0] - g
     # channel-major first (C, Q + G, N): the sums are then a batched product in XLA's own layout.  Taken as
-    # "anc,bnc->cab" on the sample-major rows, XLA transposed both operands around the product (measured: the lm
+    # "anc,bnc->cab" on the sample-major rows, XLA transposes both operands around the product (measured: the lm
     # solve of ggx_conductor on 10,000 x 3 samples 21-24 ms against 15-16.5 ms, cook_torrance's 4.4-4.9 against
     # 3.1-3.9 ms, ggx_conductor's summary 4.6-6.3 against 3.7-5.0 ms)
     z = jnp.transpose(rows.reshape(rows.shape[0], -1, c), (2, 0, 1))
@@ -211,18 +212,18 @@ def levenberg_marquardt(fun: Callable, x0, lower, upper, args=(), max_steps: int
         cosine = jnp.where(informative, g_free / jnp.maximum(col * jnp.sqrt(2.0 * c), 1e-300), 0.0)
         stationary = jnp.max(cosine, initial=0.0) <= STATIONARY
         # the cost-reduction test also passes for a tiny step of a heavily damped solve creeping along a flat
-        # ridge (measured: ward on in-plane data stopped 4% above its optimum, or not, by rounding).  There the
+        # ridge (measured: ward on in-plane data stops 4% above its optimum, or not, by rounding).  There the
         # undamped model still promises a real decrease: reset the damping and go on, up to RESETS times; the next
         # such stop ends the solve as FTOL, any other end is reported as it is (a stall or the step limit is not
         # converged).
-        # over the columns the data determine: a column of zeros (a parameter the data do not depend on) made
+        # over the columns the data determine: a column of zeros (a parameter the data do not depend on) would make
         # the undamped system singular, its step 0 and its promise 0
         gn, gn_ok = _solve(a, g, _free(x, g, lower, upper) & informative, 0.0, finite=True)
         promised = -(g @ gn) - 0.5 * gn @ (a @ gn)
         creeping = small_f & (s.reset < RESETS) & (promised > RIDGE * c)
         # and the Gauss-Newton decrement: where even the undamped step promises at most ftol of the cost, the
         # point is the optimum to that tolerance (MINPACK's ftol test on the predicted reduction).  Without it a
-        # solve whose last accepted step lowered the cost by a hair more than ftol went on rejecting steps that
+        # solve whose last accepted step lowers the cost by a hair more than ftol goes on rejecting steps that
         # cannot lower a cost already at its rounding, up to 9 full passes (measured: cook_torrance from
         # roughness 0.2, 9-14 steps by the rounding of its sums, where 5 reach the optimum to the last digit)
         small_f = (small_f & ~creeping) | (~first & gn_ok & jnp.isfinite(c) & (jnp.abs(promised) <= ftol * c))

@@ -85,7 +85,7 @@ def check_enough_samples(samples: SampleSet, model: Model, n_params: int | None 
     One value more than the parameters is the least that leaves a residual
     degree of freedom for an uncertainty estimate.
     """
-    if not isinstance(samples, SampleSet):  # a file name raised AttributeError
+    if not isinstance(samples, SampleSet):  # a file name: this message, not an AttributeError
         raise BrdfError(f"the samples are a SampleSet (brdffit.io.load_samples reads a file), not "
                         f"{type(samples).__name__} {samples!r:.60}")
     n_params = Layout(model, samples.n_channels).size if n_params is None else n_params
@@ -137,7 +137,7 @@ PACKED = ("ix", "iy", "iz", "ox", "oy", "oz", "cos_i")
 def unpack(block, n_channels: int, scale=1.0) -> dict:
     """The data dict of a packed set (7 + 3C, N) (numpy or, in a compiled call, jax.numpy): views of its rows.
 
-    One array to put on the device instead of eleven: their per-array cost was 0.41 of a 4.8 ms warm fit
+    One array to put on the device instead of eleven: their per-array cost is 0.41 of a 4.8 ms warm fit
     (cook_torrance, 10,000 x 3)."""
     n, c = block.shape[-1], n_channels
     d = {k: block[i] for i, k in enumerate(PACKED)}

@@ -25,7 +25,8 @@ from .problem import Spec, jacobian_groups, predict, residuals
 CONDITION = 1e-8
 #: correlations beyond this are reported
 STRONG_CORRELATION = 0.995
-#: added to the unit diagonal of the normalised normal matrix before inverting it (pinv's rcond of old)
+#: added to the unit diagonal of the normalised normal matrix before inverting it: a relative floor on its
+#: eigenvalues (the role of pinv's rcond)
 RIDGE = 1e-14
 
 
@@ -90,7 +91,7 @@ def _projected_normal(spec: Spec, x, d):
     dB_k/dt_j], which one evaluation of the basis with the J shape tangents gives.  So every sum of J'J is a
     combination of the weighted sums S_c = sum_n w_nc^2 U U' (one product of the rows' pairs with w^2, as
     :func:`.varpro._gram`).  Measured on cook_torrance, 10,000 x 3 (jitted, median of 50): the summary through
-    the full model's Jacobian (three tangents, then their (C, 4, N) products) took 2.6 ms, this way 1.04 ms; J'J
+    the full model's Jacobian (three tangents, then their (C, 4, N) products) takes 2.6 ms, this way 1.04 ms; J'J
     equal to 1e-15 for every such built-in model.
     """
     sp = varpro.split(spec)
@@ -144,7 +145,7 @@ def stderr_and_corr(s: dict) -> tuple[np.ndarray, np.ndarray]:
 def eigen(normal) -> tuple[np.ndarray, np.ndarray]:
     """``np.linalg.eigh`` of normal matrices (P, P), or stacked (..., P, P): a matrix that is not finite (a weight
     so large that its square overflows, 1 / sigma^2 of sigma 1e-300) gets NaN eigenvalues and unit vectors, so
-    it names no combination, where LAPACK raised for it and, in a batch's one call, for its whole chunk.  The
+    it names no combination, where LAPACK would raise for it and, in a batch's one call, for its whole chunk.  The
     result says why (:func:`~.api.result_of`: the loss is not finite)."""
     normal = np.asarray(normal)
     ok = np.all(np.isfinite(normal), axis=(-2, -1))

@@ -151,10 +151,10 @@ def _gram(bt, b0, d):
     samples that depends on theta comes out of one matrix product: the rows
     [B_a B_b, B_a B0, B0^2, B_a, B0] (N wide) times the data's columns
     [w^2, w^2 y] (N, 2C); sum w^2 y^2 is the data's alone.  On the CPU each
-    separate reduction over N measured about as long as that whole product
-    (0.07-0.1 ms at N = 10,240), and six of them made the projection cost twice
-    the model.  (Rows of ones and a column of w^2 y^2 as well, 10 x 3C, made
-    the product 1.7 times the work.)
+    separate reduction over N measures about as long as that whole product
+    (0.07-0.1 ms at N = 10,240), and six of them would make the projection cost
+    twice the model.  (Rows of ones and a column of w^2 y^2 as well, 10 x 3C,
+    make the product 1.7 times the work.)
     """
     k = bt.shape[0]
     c = d["y"].shape[1]
@@ -201,7 +201,7 @@ def scan_costs(spec: Spec, thetas, d):
     at a time against 1.0-1.7 ms for a vmapped block of 64, and in a batch of 64
     sets 0.8 ms against 2.1 ms per set (one candidate's rows stay in cache).  More
     candidates run in vmapped blocks of 64: there the loop's cost per candidate
-    made one at a time up to 2x slower (512 candidates of ggx+ggx, 256 of ward).
+    makes one at a time up to 2x slower (512 candidates of ggx+ggx, 256 of ward).
     For a basis shared by all channels (no per-channel theta); :func:`residuals`
     serves the others.
     """
@@ -241,9 +241,9 @@ def residuals_and_colours(spec: Spec, theta, d):
     """The weighted residuals (N, C) and the projected parameters (K, C) they are optimal for.
 
     Not flattened: the solve's sums of products (:func:`~.lm.normal_equations`) then take them as they are.
-    Flattened, in a module exported with a symbolic sample axis (:mod:`brdffit.aot`), XLA wrote the residuals
-    and their tangent out and read them back for each sum: cook_torrance's evaluation (10,000 x 3) measured
-    18-25% slower than traced; not flattened, exported and traced ran alike, and as fast as the traced flat one.
+    Flattened, in a module exported with a symbolic sample axis (:mod:`brdffit.aot`), XLA writes the residuals
+    and their tangent out and reads them back for each sum: cook_torrance's evaluation (10,000 x 3) measures
+    18-25% slower than traced; not flattened, exported and traced run alike, and as fast as the traced flat one.
     """
     cols, f = project(spec, theta, d)
     return d["w"] * (f - d["y"]), cols

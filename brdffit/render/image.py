@@ -63,7 +63,7 @@ def check_tone(tone: str) -> str:
 
 
 #: the exposure's range in stops: 2^64 is 1.8e19 (a float32 scale with room to spare), and beyond 2^1024 a float
-#: overflowed (--exposure 1e9: an OverflowError after the whole render)
+#: overflows (--exposure 1e9 would raise an OverflowError after the whole render)
 MAX_EXPOSURE = 64.0
 
 

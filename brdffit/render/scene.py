@@ -34,14 +34,14 @@ from ..errors import BrdfError
 
 #: the largest magnitude of a scene's number (coordinate, scale, intensity, colour): the passes run in float32
 #: (3.4e38), and a product of two such numbers (a distance squared, an intensity times a colour) stays finite.
-#: Beyond it numpy's cast overflowed and an image of nothing or of inf was written
+#: Beyond it numpy's float32 cast overflows, and the image would be of nothing or of inf
 LIMIT = 1e18
 
 
 def check_range(values, what: str) -> None:
     """Refuse a scene number beyond :data:`LIMIT` in magnitude (``values``: numbers, finite)."""
     v = np.ravel(np.asarray(values, np.float64))
-    big = v[np.abs(v) > LIMIT]  # one numpy pass: a loop in Python took 0.26 s for a mesh of a million vertices
+    big = v[np.abs(v) > LIMIT]  # one numpy pass: a loop in Python takes 0.26 s for a mesh of a million vertices
     if big.size:
         raise BrdfError(f"{what}: {big[0]:g} is beyond the renderer's range of +-{LIMIT:g} (it runs in float32)")
 
