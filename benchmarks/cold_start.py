@@ -4,12 +4,11 @@
 
 1. *Paired*: ``brdffit fit data_synthetic/red_plastic.csv --model cook_torrance -o fit.json`` and
    ``benchmarks/scipy_fit.py`` (reads the same CSV, fits the same model with scipy's least_squares on a numpy
-   formula, writes JSON) run as processes in alternation, ``--pairs`` times, with brdffit's executable cache
-   warm (one untimed run first); the median of the per-pair ratios is reported.
-2. *First runs* (``--first-runs``): each model's first fit after install (``scripts/setup.sh``, which builds
-   the exported modules of ``python -m brdffit.prebuild``), the executable cache empty (a fresh
-   ``BRDFFIT_CACHE_DIR`` per model), on red_plastic; then the second run; then a first run without the
-   exported modules (``BRDFFIT_EXPORTS`` pointed at an empty folder: every cache empty).
+   formula, writes JSON) run as processes in alternation, ``--pairs`` times, with brdffit's cache folder
+   warm (one untimed run first: its exported modules and executables on disk); the median of the per-pair
+   ratios is reported.
+2. *First runs* (``--first-runs``): each model's first fit with every cache empty (a fresh
+   ``BRDFFIT_CACHE_DIR`` per model), on red_plastic, then its second run.
 3. ``brdffit fit --mcmc`` (2,000 steps, default walkers) on matte_clay and ``brdffit render FIT.json`` of a
    sphere, each cold (empty cache) and warm.
 All whole-process wall times, measured here, on this machine, in the same run.
@@ -73,11 +72,8 @@ def first_runs(tmp: str, models=FIRST_MODELS) -> list[dict]:
         env = env_with(os.path.join(tmp, f"cache-{m}"))
         cmd = BRDFFIT + ["fit", csv, "--model", m, "-o", os.path.join(tmp, f"{m}.json")]
         row = {"model": m, "first_s": wall(cmd, env), "second_s": wall(cmd, env)}
-        bare = {**env_with(os.path.join(tmp, f"cache-{m}-bare")), "BRDFFIT_EXPORTS": os.path.join(tmp, "none")}
-        row["bare_s"] = wall(cmd, bare)  # as if scripts/setup.sh had not built the exported modules
         rows.append(row)
-        print(f"  {m:<24} first {row['first_s']:.2f} s, second {row['second_s']:.2f} s, first without exported "
-              f"modules {row['bare_s']:.2f} s", flush=True)
+        print(f"  {m:<24} first {row['first_s']:.2f} s, second {row['second_s']:.2f} s", flush=True)
     return rows
 
 
@@ -107,12 +103,12 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         p = paired(args.pairs, tmp)
         lines += ["| process (red_plastic, cook_torrance) | median wall s |", "|---|---|",
-                  f"| `brdffit fit` (executable cache warm) | {p['brdffit_median_s']:.3f} |",
+                  f"| `brdffit fit` (cache folder warm) | {p['brdffit_median_s']:.3f} |",
                   f"| scipy script (`benchmarks/scipy_fit.py`) | {p['scipy_median_s']:.3f} |",
                   f"| **median ratio of {p['pairs']} alternating pairs** | **{p['ratio_median']:.2f}x** |", ""]
         print("\n".join(lines), flush=True)
         extra = mcmc_and_render(tmp)
-        more = ["| command | cold (empty executable cache) s | warm s |", "|---|---|---|",
+        more = ["| command | first (empty cache folder) s | second s |", "|---|---|---|",
                 f"| `brdffit fit --mcmc --steps 2000` (matte_clay, oren_nayar) | {extra['mcmc_cold_s']:.2f} | "
                 f"{extra['mcmc_warm_s']:.2f} |",
                 f"| `brdffit render FIT.json` (sphere, 512x512) | {extra['render_cold_s']:.2f} | "
@@ -130,9 +126,8 @@ def main(argv=None) -> int:
             else:
                 models = tuple(args.models.split(","))
             rows = first_runs(tmp, models)
-            lines += ["| model | first run after install s | second run s | first run, no exported modules s |",
-                      "|---|---|---|---|"]
-            lines += [f"| {r['model']} | {r['first_s']:.2f} | {r['second_s']:.2f} | {r['bare_s']:.2f} |" for r in rows]
+            lines += ["| model | first run, every cache empty s | second run s |", "|---|---|---|"]
+            lines += [f"| {r['model']} | {r['first_s']:.2f} | {r['second_s']:.2f} |" for r in rows]
     if args.output:
         with open(args.output, "w") as f:
             f.write("\n".join(lines) + "\n")

@@ -87,15 +87,18 @@ def _warn_once(key: str, message: str) -> None:
         warnings.warn(message, CacheWarning, stacklevel=3)
 
 
-def _own_folder(path: str) -> str | None:
-    """``path``, made (mode 0700) where missing, if it is the user's own (:func:`trusted`); None with one
-    warning where it is not; None quietly where it cannot be made (a read-only home: every run compiles)."""
+def _own_folder(path: str, warn: bool = True) -> str | None:
+    """``path``, made (mode 0700) where missing, if it is the user's own (:func:`trusted`); None, with one
+    warning (``warn``), where it is not; None quietly where it cannot be made (a read-only home: every run
+    compiles)."""
     try:
         os.makedirs(path, mode=0o700, exist_ok=True)
     except OSError:
         return None
     if trusted(path):
         return path
+    if not warn:
+        return None
     try:
         st = os.stat(path)
         why = "not yours" if st.st_uid != os.getuid() else f"writable by others (mode {stat.S_IMODE(st.st_mode):o})"
@@ -106,10 +109,10 @@ def _own_folder(path: str) -> str | None:
     return None
 
 
-def folder() -> str | None:
-    """brdffit's cache folder if it may be used (:func:`trusted`), else None."""
+def folder(warn: bool = True) -> str | None:
+    """brdffit's cache folder if it may be used (:func:`trusted`), else None (with one warning: ``warn``)."""
     root = _cache_root()
-    return None if root is None else _own_folder(root)
+    return None if root is None else _own_folder(root, warn)
 
 
 def configure() -> None:
@@ -122,8 +125,10 @@ def configure() -> None:
     """
     if jax.config.jax_compilation_cache_dir:
         return
-    root = folder()
-    xla = None if root is None else _own_folder(os.path.join(root, "xla"))
+    # quietly here: a folder that is not the user's own is warned about when brdffit first compiles, where the
+    # program (the CLI) shows warnings its own way
+    root = folder(warn=False)
+    xla = None if root is None else _own_folder(os.path.join(root, "xla"), warn=False)
     if xla is None:
         return
     jax.config.update("jax_compilation_cache_dir", xla)
@@ -323,6 +328,10 @@ class cached:
             self._prepared.add(key)
             self.prepare(*make_args())
 
+    def _compile(self, lowered):
+        cpu = jax.default_backend() == "cpu"
+        return compile_with(lowered, {k: v for k, v in self.options.items() if cpu or not k.startswith("xla_cpu_")})
+
     def prepare(self, *args) -> None:
         """Start getting the executable for arguments shaped like ``args`` ready, in the background: lowered
         here (Python holds the GIL), compiled or loaded there (XLA: two at a time)."""
@@ -331,10 +340,6 @@ class cached:
             self._export(_shaped(args), report=True)
         elif sig not in self._calls:
             self._calls[sig] = _pool().submit(self._compile, self._lower(_shaped(args)))
-
-    def _compile(self, lowered):
-        cpu = jax.default_backend() == "cpu"
-        return compile_with(lowered, {k: v for k, v in self.options.items() if cpu or not k.startswith("xla_cpu_")})
 
     # --- exported modules: a later process lowers the stored module instead of tracing the function ---
     def _export_path(self, args) -> str | None:
@@ -354,6 +359,7 @@ class cached:
     def _lower(self, args):
         """``self.fn`` lowered for ``args`` (shapes): from its exported module, made first where it is missing
         (its symbolic trace replaces the concrete one), or traced where the function cannot be exported."""
+        folder()  # warns, once, where the cache folder is not the user's own
         exported = self._export(args)
         if exported is not None:
             return jax.jit(exported.call).lower(*args)

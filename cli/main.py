@@ -1,7 +1,6 @@
 """``brdffit``: parse, call one library function, turn library errors into one line and exit 2.
 
-Subcommands live in their own modules and import the library lazily, so that
-``brdffit --help`` and argument errors answer without loading JAX.  The
+Subcommands live in their own modules, imported when their command runs.  The
 library's messages name values and parameters; here an option's library name
 (``starts``) becomes its flag (``--starts``).
 """
