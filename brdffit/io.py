@@ -1,8 +1,5 @@
 """Reading and writing BRDF samples: CSV, MERL binary and ASTM E1392 text.
 
-(Over 400 lines: CSV and ASTM share the table parser and its one-line messages; MERL lives in
-:mod:`brdffit.merl`, re-exported here.)
-
 Every reader returns one :class:`~brdffit.samples.SampleSet` and rejects bad
 input with a :class:`~brdffit.errors.BrdfError` whose one-line message names
 the file, the line or column, and what is wrong.  Readers validate once, here

@@ -1,8 +1,5 @@
 """The analytic BRDF models: one implementation, used by fitter, sampler and renderer.
 
-(Over 400 lines: every formula of the registry in one module, each model a short function beside its
-parameter declaration; the shared parameter specs and the registry read best with the models that use them.)
-
 Each model is a pure function ``f(p, g)`` of a parameter dict ``p`` and a
 :class:`~brdffit.geometry.Local` frame ``g``, plus a parameter spec.  The
 conventions are those of :mod:`brdffit.geometry`: BRDF in 1/sr without the

@@ -1,7 +1,5 @@
 """An interactive preview of fitted materials in Jupyter: the renderer behind ipywidgets controls.
 
-(Over 400 lines: one widget class, its controls and their callbacks, which read best together.)
-
 ``brdffit.viewer(fit, scene="sphere")`` shows the rendered material with controls for the model
 (each fitted one, or any registered model at its defaults; for a posterior, a draw from the
 chain), every parameter (a slider per channel within its bounds), one light (point or directional,

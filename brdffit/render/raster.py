@@ -1,8 +1,5 @@
 """Geometry kernels: analytic ray casting of spheres and planes, and a tiled rasterizer for meshes.
 
-(Over 400 lines: the two rasterizers, analytic shapes and tiled triangle meshes, share their
-tiling, binning and G-buffer layout; split, each half would import most of the other.)
-
 Every kernel works on the covered 8x8 tiles only: a plane is a
 ``[tiles, 64]`` array (one row per tile, its pixels row-major), so empty
 tiles cost nothing in the geometry pass nor in the lighting pass, and no

@@ -1,8 +1,5 @@
 """What the renderer draws: camera, lights, objects, textures and Wavefront OBJ meshes.
 
-(Over 400 lines: the scene description and the OBJ reader that builds its meshes belong together;
-two thirds of the OBJ part is the vectorized fast path and the line-by-line path that names errors.)
-
 Everything here is a small frozen dataclass of plain floats (hashable, cheap to
 compare), so that a :class:`~brdffit.render.Renderer` can tell which pass a
 change invalidates: a new camera or object re-runs the geometry pass, new
