@@ -323,11 +323,31 @@ def _resolve(path_value, fit_path) -> str | None:
     return os.path.join(base, path_value)
 
 
+class _Duplicate(ValueError):
+    pass
+
+
+def _unique(pairs):
+    """A JSON object's pairs as a dict, refusing a key given twice (json keeps the last value silently)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Duplicate(k)
+        out[k] = v
+    return out
+
+
 def read_json(path) -> Any:
+    """A fit file's JSON: each key once per object, nested to a sane depth, else a one-line FitFileError."""
     src = os.fspath(path)
     try:
         with open(src, encoding="utf-8") as fh:
-            return json.load(fh)
+            return json.load(fh, object_pairs_hook=_unique)
+    except _Duplicate as e:
+        raise FitFileError(f"{src}: the key '{e.args[0]}' is given twice in one object (which value is meant?)") \
+            from None
+    except RecursionError:
+        raise FitFileError(f"{src}: nested too deeply to be a fit file") from None
     except FileNotFoundError:
         raise FitFileError(f"{src}: no such fit file") from None
     except IsADirectoryError:
@@ -352,6 +372,10 @@ def load_fit(fit) -> FitFile:
         data = read_json(path)
     if not isinstance(data, Mapping):
         raise FitFileError(f"{src}: a fit file holds a JSON object")
+    version = data.get("format", FORMAT)
+    if version != FORMAT or isinstance(version, bool):
+        raise FitFileError(f"{src}: fit file format {version!r}: this brdffit reads format {FORMAT} "
+                           "(written by another version of brdffit?)")
     fits = data.get("fits")
     if fits is not None and (not isinstance(fits, list) or not fits):
         raise FitFileError(f"{src}: 'fits' must be a non-empty list")

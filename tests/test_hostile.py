@@ -322,6 +322,25 @@ def test_plot_and_render_read_the_same_validated_fit(tmp_path, x, needle):
     assert not (tmp_path / "p.png").exists() and not (tmp_path / "r.png").exists()
 
 
+@pytest.mark.parametrize("change, needle", [
+    (lambda text: text.replace('"model":', '"model": "lambert", "model":', 1), "the key 'model' is given twice"),
+    (lambda text: text.replace('"format": 1', '"format": 2', 1), "fit file format 2: this brdffit reads format 1"),
+    (lambda text: text.replace('"format": 1', '"format": "1"', 1), "fit file format '1'"),
+    (lambda text: "[" * 100_000 + "]" * 100_000, "nested too deeply"),
+])
+def test_a_fit_file_that_cannot_be_read_exactly_is_refused(tmp_path, change, needle):
+    """A key given twice, a format version this brdffit does not know, a file nested past Python's stack: one
+    line each (json kept the last of two values; another version was read as this one)."""
+    fit = _fit_file(tmp_path)
+    text = fit.read_text()
+    assert '"format": 1' in text and '"model":' in text
+    fit.write_text(change(text))
+    for cmd in (["render", fit, "-o", tmp_path / "r.png", "--size", "32,32"],
+                ["export", fit, "--format", "mitsuba", "-o", tmp_path / "m.xml"]):
+        _one_line_error(run_cli(*cmd), needle)
+    assert not (tmp_path / "r.png").exists() and not (tmp_path / "m.xml").exists()
+
+
 def test_plot_of_a_fit_whose_chain_is_not_a_chain(tmp_path):
     fit = _fit_file(tmp_path, chain="bad.chain.npz")
     (tmp_path / "bad.chain.npz").write_bytes(b"PK not a zip")
