@@ -580,3 +580,33 @@ def test_masked_bins_are_not_counted_as_samples():
     with contextlib.redirect_stdout(buf):
         print_fit(r)
     assert "70 values fitted (100 samples x 1 channels, 30 masked)" in buf.getvalue()
+
+
+# --- readers that must read the data exactly or refuse ---------------------------------------------------
+def test_an_obj_with_a_byte_order_mark_keeps_its_first_vertex(tmp_path):
+    from brdffit.render.scene import load_obj
+
+    body = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"
+    (tmp_path / "plain.obj").write_bytes(body)
+    (tmp_path / "bom.obj").write_bytes(b"\xef\xbb\xbf" + body)
+    plain, bom = load_obj(tmp_path / "plain.obj"), load_obj(tmp_path / "bom.obj")
+    assert np.array_equal(plain.vertices, bom.vertices) and np.array_equal(plain.faces, bom.faces)
+    assert len(bom.vertices) == 4
+
+
+@pytest.mark.parametrize("grey, srgb", [(True, False), (False, True)])
+def test_a_16_bit_greyscale_texture_is_read_in_its_own_range(tmp_path, grey, srgb):
+    from PIL import Image
+
+    from brdffit.render.scene import load_texture
+
+    values = np.array([[0, 16384, 32768], [49152, 65535, 1000]], np.uint16)
+    Image.fromarray(values).save(tmp_path / "map.png")
+    with Image.open(tmp_path / "map.png") as im:
+        assert im.mode.startswith("I")
+    t = load_texture(tmp_path / "map.png", srgb=srgb, grey=grey)
+    linear = values.astype(np.float64) / 65535.0
+    want = np.where(linear <= 0.04045, linear / 12.92, ((linear + 0.055) / 1.055) ** 2.4) if srgb else linear
+    got = np.asarray(t.data, np.float64)
+    assert got.shape[:2] == values.shape and got.shape[-1] == (1 if grey else 3)
+    np.testing.assert_allclose(got[..., 0], want, rtol=1e-5, atol=1e-6)

@@ -176,8 +176,16 @@ def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False)
         raise BrdfError(f"{path}: texture must be PNG, JPEG, BMP or TGA")
     try:
         with Image.open(path) as im:
-            im = im.convert("L" if grey else "RGB")
-            data = np.asarray(im, np.float32) / 255.0
+            if im.mode.startswith("I"):  # 16-bit greyscale (Pillow's "I;16" or "I"): its own range, not 8 bits
+                data = np.asarray(im).astype(np.float32)
+                if data.size and (data.min() < 0 or data.max() > 65535):
+                    raise BrdfError(f"{path}: a {im.mode} image with values outside 0-65535: textures are 8 or "
+                                    "16 bits per channel")
+                data = data / 65535.0
+                if not grey:
+                    data = np.repeat(data[..., None], 3, axis=-1)
+            else:
+                data = np.asarray(im.convert("L" if grey else "RGB"), np.float32) / 255.0
     except FileNotFoundError:
         raise BrdfError(f"{path}: no such texture file") from None
     except (UnidentifiedImageError, OSError) as e:
@@ -429,7 +437,7 @@ def load_obj(path: str | os.PathLike) -> Mesh:
     except IsADirectoryError:
         raise BrdfError(f"{path}: is a directory, not an OBJ file") from None
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte-order mark is not part of the first statement
     except UnicodeDecodeError:
         raise BrdfError(f"{path}: not a text file (OBJ is text)") from None
     return parse_obj(text, os.path.basename(path))
