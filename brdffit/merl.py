@@ -203,10 +203,11 @@ def read_merl(path, positions: str = "centre") -> SampleSet:
                      provenance={"file": name, "format": "merl", "positions": positions, "layout": "merl-grid"})
 
 
-def _merl_table(samples: SampleSet) -> np.ndarray:
+def _merl_table(samples: SampleSet, binned: bool) -> np.ndarray:
     """(3, 1458000) values in 1/sr for :func:`write_merl`; missing bins are -scale (stored -1)."""
-    if samples.n_channels not in (1, 3):
-        raise BrdfError(f"write_merl: MERL files hold 3 channels (r, g, b), the samples have {samples.n_channels}")
+    if samples.n_channels != 3 and not (binned and samples.n_channels == 1):
+        raise BrdfError(f"write_merl: MERL files hold 3 channels (r, g, b), the samples have {samples.n_channels}"
+                        + ("" if samples.n_channels != 1 else " (binned=True writes it to all three)"))
     values = np.broadcast_to(samples.values, (samples.n, 3))
     mask = np.broadcast_to(samples.mask, (samples.n, 3))
     missing = -MERL_SCALE[:, None]
@@ -216,6 +217,8 @@ def _merl_table(samples: SampleSet) -> np.ndarray:
         above = (samples.wi[:, 2] > 0) & (samples.wo[:, 2] > 0)
         return np.where(~mask.T & above, missing, values.T)
     idx = merl_index(samples.wi, samples.wo)
+    if not binned:
+        _check_on_grid(samples, idx)
     table = np.empty((3, MERL_SIZE))
     for c in range(3):
         m = mask[:, c]
@@ -225,18 +228,43 @@ def _merl_table(samples: SampleSet) -> np.ndarray:
     return table
 
 
-def write_merl(path, data) -> None:
+def _check_on_grid(samples: SampleSet, idx: np.ndarray) -> None:
+    """Refuse samples that a MERL file cannot give back as they are: each must sit at its bin's centre or
+    lower edge (phi_h = 0, as :func:`read_merl` places it), one sample a bin."""
+    off = None
+    for positions in ("centre", "edge"):
+        wi, wo = _merl_grid(positions)
+        bad = ~(np.all(np.abs(samples.wi - wi[idx]) < 1e-9, axis=1) & np.all(np.abs(samples.wo - wo[idx]) < 1e-9,
+                                                                               axis=1))
+        if not bad.any():
+            off = None
+            break
+        off = int(np.argmax(bad)) if off is None else min(off, int(np.argmax(bad)))
+    if off is not None:
+        raise BrdfError(f"write_merl: sample {off + 1} is not at a MERL bin's position (MERL keeps values on its own "
+                        "90 x 90 x 180 grid, and reading it back would move the samples): write CSV to keep "
+                        "them, or bin them (binned=True)")
+    _, first, counts = np.unique(idx, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        k = int(np.sort(first[counts > 1])[0])
+        raise BrdfError(f"write_merl: sample {k + 1} shares its MERL bin with another (a bin holds one value): "
+                        "write CSV to keep both, or average them (binned=True)")
+
+
+def write_merl(path, data, binned: bool = False) -> None:
     """Write a MERL ``.binary`` file, atomically.
 
     ``data`` is an array of values in 1/sr, shaped (3, 1458000) or
     (3, 90, 90, 180) (negative entries mark missing bins), or a
-    :class:`SampleSet` with 3 channels (or 1, written to all three).  A set from
-    :func:`read_merl` is written bin for bin; any other set is binned with
-    :func:`merl_index`, averaging the unmasked samples that share a bin, and
-    bins without samples are written as missing (-1 before scaling).
+    :class:`SampleSet` with 3 channels.  A set from :func:`read_merl` is written
+    bin for bin; any other set must read back as it is: every sample at its
+    bin's centre or lower edge with phi_h = 0, one a bin (a BrdfError says which
+    sample is not).  With ``binned`` any set is binned with :func:`merl_index`,
+    averaging the unmasked samples that share a bin (a 1-channel set written to
+    all three); bins without samples are written as missing (-1 before scaling).
     """
     if isinstance(data, SampleSet):
-        table = _merl_table(data)
+        table = _merl_table(data, binned)
     else:
         table = np.asarray(data, np.float64)
         if table.shape not in ((3, MERL_SIZE), (3, *MERL_SHAPE)):

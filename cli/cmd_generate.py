@@ -60,6 +60,12 @@ def run(args):
     out = Path(output_file(args.output, (".csv", ".binary"), "-o"))
     io.check_digits(args.digits)  # before the data are made
     options = {k: getattr(args, k) for k in GEOMETRY_OPTIONS if getattr(args, k) is not None}
+    if out.suffix.lower() == ".binary" and (args.geometry != "merl" or options.get("rotate")):
+        from brdffit.errors import BrdfError
+
+        what = "--rotate" if args.geometry == "merl" else f"--geometry {args.geometry}"
+        raise BrdfError(f"-o '{out}': a MERL file keeps samples on its own grid only, and reading it back would "
+                        f"move those of {what}: write .csv, or use --geometry merl")
     noise = synth.Instrument(**{k: getattr(args, k) for k in NOISE_FLAGS if getattr(args, k) is not None})
     channels = [c.strip() for c in args.channels.split(",")] if args.channels else None
     samples, truth = synth.generate(args.model, args.param, args.geometry, args.seed, noise,

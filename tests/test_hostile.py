@@ -267,7 +267,7 @@ def test_merl_edge_positions_round_trip_into_their_own_bins(tmp_path):
     s, truth = synth.generate("cook_torrance", {"kd": 0.2, "f0": 0.04, "roughness": 0.3}, "merl", seed=0,
                               positions="edge", subsample=3)
     path = tmp_path / "m.binary"
-    io.write_merl(path, s)
+    io.write_merl(path, s, binned=True)  # one channel, written to all three
     back = io.read_merl(path, positions="edge")
     idx = io.merl_index(s.wi, s.wo)
     np.testing.assert_allclose(back.values[idx], np.broadcast_to(s.values, (s.n, 3)), rtol=1e-12)
@@ -610,3 +610,29 @@ def test_a_16_bit_greyscale_texture_is_read_in_its_own_range(tmp_path, grey, srg
     got = np.asarray(t.data, np.float64)
     assert got.shape[:2] == values.shape and got.shape[-1] == (1 if grey else 3)
     np.testing.assert_allclose(got[..., 0], want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--geometry", "hemisphere"], "--geometry hemisphere: write .csv"),
+    (["--geometry", "merl", "--subsample", "9", "--rotate"], "--rotate: write .csv"),
+    (["--geometry", "merl", "--subsample", "9", "-p", "albedo=0.3"], "MERL files hold 3 channels (r, g, b), the samples have 1"),
+])
+def test_generate_writes_no_merl_file_that_would_read_back_otherwise(tmp_path, args, needle):
+    out = tmp_path / "x.binary"
+    r = run_cli("generate", "--model", "lambert", *args, "-o", out)
+    _one_line_error(r, needle)
+    assert not os.listdir(tmp_path)
+
+
+def test_a_merl_file_generated_on_its_grid_reads_back_exactly(tmp_path):
+    out = tmp_path / "x.binary"
+    r = run_cli("generate", "--model", "lambert", "-p", "albedo=0.3,0.2,0.1", "--geometry", "merl", "--subsample", "9",
+                "--gain", "0", "--floor", "0", "-o", out)
+    assert r.returncode == 0, r.stderr
+    back = io.read_merl(out)
+    s, _ = synth.generate("lambert", {"albedo": [0.3, 0.2, 0.1]}, "merl", seed=0, subsample=9,
+                          noise=synth.Instrument(gain=0.0, floor=0.0))
+    idx = io.merl_index(s.wi, s.wo)
+    assert int(back.mask.any(axis=1).sum()) == s.n
+    np.testing.assert_allclose(back.values[idx], s.values, rtol=1e-15)
+    np.testing.assert_allclose(back.wi[idx], s.wi, atol=1e-12)

@@ -259,12 +259,15 @@ def test_write_merl_bins_scattered_samples(tmp_path):
     wi, wo = _pair(50, 21)
     s = SampleSet(np.vstack([wi, wi]), np.vstack([wo, wo]), [[1.0, 2.0, 3.0], [3.0, 2.0, 1.0]])
     p = tmp_path / "b.binary"
-    bio.write_merl(p, s)
+    with pytest.raises(BrdfError, match="sample 51 shares its MERL bin|is not at a MERL bin's position"):
+        bio.write_merl(p, s)  # it would not read back as it is
+    assert not p.exists()
+    bio.write_merl(p, s, binned=True)
     m = bio.read_merl(p)
     np.testing.assert_allclose(m.values[589500], [2, 2, 2], rtol=1e-15)  # the mean of the two
     assert m.mask.sum() == 3  # every other bin is missing
     with pytest.raises(BrdfError, match="MERL files hold 3 channels"):
-        bio.write_merl(p, SampleSet(wi, wo, [[1.0, 2.0]]))
+        bio.write_merl(p, SampleSet(wi, wo, [[1.0, 2.0]]), binned=True)
     with pytest.raises(BrdfError, match="expected values shaped"):
         bio.write_merl(p, np.zeros((3, 10)))
 
