@@ -14,14 +14,49 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
 
-from .errors import OptionError
+from .errors import BrdfError, OptionError
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
+
+
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder"))
+
+
+def special(path: str | os.PathLike) -> str | None:
+    """What ``path`` is where it exists and is not a regular file ("a FIFO", "a character device", ...), after
+    symlinks; None for a regular file or nothing."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    return next((name for test, name in _KINDS if test(mode)), None)
+
+
+def check_input(path: str | os.PathLike, what: str = "file") -> None:
+    """Refuse, before opening it, an input that is not a regular file: reading a FIFO would wait forever for a
+    writer, a device would never end."""
+    kind = special(path)
+    if kind is not None:
+        raise BrdfError(f"{os.fspath(path)}: is {kind}, not a {what}")
+
+
+def _device(path: Path) -> bool:
+    return special(path) in ("a character device", "a block device")
+
+
+def check_output(path: str | os.PathLike) -> None:
+    """Refuse an output that exists as something no file may replace (a FIFO, a socket, a folder).  A device
+    (``/dev/null``) is written through, not replaced."""
+    kind = special(path)
+    if kind is not None and kind not in ("a character device", "a block device"):
+        raise BrdfError(f"{os.fspath(path)}: is {kind}: no file is written over it")
 
 
 @contextlib.contextmanager
@@ -33,6 +68,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     writer choosing its format by extension chooses the right one.
     """
     path = Path(path)
+    check_output(path)
+    if _device(path):  # written through: a device is not a file to replace
+        yield path
+        return
     _remove_stale(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix)
     os.close(fd)
@@ -85,7 +124,8 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", encoding: str | None 
         with open(tmp, mode, **kw) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if not _device(tmp):  # a device (/dev/null) cannot be synced, and need not be
+                os.fsync(f.fileno())
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from .angles import to_angles
-from .atomic import atomic_write
+from .atomic import atomic_write, check_input
 from .errors import BrdfError, DataError, OptionError
 from .merl import (EDGE, MERL_BYTES, MERL_CHANNELS, MERL_SCALE, MERL_SHAPE, MERL_SIZE, from_half_diff,  # noqa: F401
                    half_diff, merl_angles, merl_bins, merl_directions, merl_index, merl_lookup, merl_weights,
@@ -488,6 +488,8 @@ def load_samples(path, radians: bool | None = None, positions: str = "centre", c
     "edge"; ``channels`` names the value columns of a CSV or ASTM file to read.
     """
     fmt = FORMATS.get(Path(path).suffix.lower())
+    if fmt is not None:
+        check_input(path, "sample file")
     if fmt == "csv":
         return read_csv(path, radians=bool(radians), channels=channels)
     if fmt == "merl":

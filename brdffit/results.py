@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from . import atomic
 from .atomic import write_bytes, write_text
 from .errors import BrdfError, FitFileError
 from .models import Model, as_param_arrays, check_channel_counts, get_model
@@ -340,6 +341,8 @@ def _unique(pairs):
 def read_json(path) -> Any:
     """A fit file's JSON: each key once per object, nested to a sane depth, else a one-line FitFileError."""
     src = os.fspath(path)
+    if atomic.special(src) not in (None, "a folder"):
+        raise FitFileError(f"{src}: is {atomic.special(src)}, not a fit file")
     try:
         with open(src, encoding="utf-8") as fh:
             return json.load(fh, object_pairs_hook=_unique)

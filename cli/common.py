@@ -24,7 +24,30 @@ def output_file(path: str | None, suffixes: tuple[str, ...], flag: str, required
         raise BrdfError(f"{flag} '{path}': the folder {folder} does not exist")
     if not os.access(folder, os.W_OK):
         raise BrdfError(f"{flag} '{path}': the folder {folder} cannot be written")
+    from brdffit.atomic import check_output, special
+
+    try:
+        check_output(path)
+    except BrdfError as e:
+        raise BrdfError(f"{flag} {e}") from None
+    if special(path) is None:
+        can_hold(folder, f"{flag} '{path}'")
     return path
+
+
+def can_hold(folder: str, what: str) -> None:
+    """Whether ``folder`` can hold a new file, tried with one (an access check says yes to root on a read-only
+    file system, and to a full disk)."""
+    import tempfile
+
+    from brdffit.errors import BrdfError
+
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".brdffit-probe.")
+    except OSError as e:
+        raise BrdfError(f"{what}: the folder {folder} cannot hold a new file ({e.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def output_folder(path: str | None, flag: str) -> str:

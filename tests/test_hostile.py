@@ -636,3 +636,57 @@ def test_a_merl_file_generated_on_its_grid_reads_back_exactly(tmp_path):
     assert int(back.mask.any(axis=1).sum()) == s.n
     np.testing.assert_allclose(back.values[idx], s.values, rtol=1e-15)
     np.testing.assert_allclose(back.wi[idx], s.wi, atol=1e-12)
+
+
+# --- files that are not regular files ----------------------------------------------------------------------
+CSV = os.path.join(ROOT, "data_synthetic", "matte_clay.csv")
+
+
+def test_a_fifo_named_like_a_sample_file_is_refused_not_waited_on(tmp_path):
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    r = run_cli("fit", fifo, "--model", "lambert", timeout=120)
+    _one_line_error(r, "pipe.csv", "is a FIFO")
+
+
+def test_an_output_that_is_a_device_is_written_through_not_replaced(tmp_path):
+    import stat
+
+    dev = tmp_path / "out.json"
+    try:
+        os.mknod(dev, 0o666 | stat.S_IFCHR, os.makedev(1, 3))  # the same device as /dev/null
+    except PermissionError:
+        pytest.skip("making a device node needs root")
+    r = run_cli("fit", CSV, "--model", "lambert", "-o", dev)
+    assert r.returncode == 0, r.stderr
+    assert stat.S_ISCHR(os.stat(dev).st_mode)  # still the device, not a file put in its place
+    assert os.listdir(tmp_path) == ["out.json"]
+
+
+def test_an_output_that_is_a_fifo_is_refused_before_any_work(tmp_path):
+    fifo = tmp_path / "out.json"
+    os.mkfifo(fifo)
+    t0 = time.perf_counter()
+    r = run_cli("fit", CSV, "--model", "lambert", "-o", fifo, timeout=120)
+    _one_line_error(r, "is a FIFO", "-o")
+    assert "model lambert" not in r.stdout  # refused before the fit
+
+
+def test_a_folder_that_cannot_hold_a_new_file_is_found_before_the_work(tmp_path):
+    full = tmp_path / "full"
+    full.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k,nr_inodes=2", "tmpfs", str(full)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("mounting a small file system needs root")
+    try:
+        for k in range(4):  # use up its inodes: the folder still passes an access check
+            try:
+                (full / f"f{k}").write_bytes(b"")
+            except OSError:
+                break
+        assert os.access(full, os.W_OK)
+        r = run_cli("fit", CSV, "--model", "lambert", "-o", full / "x.json")
+        _one_line_error(r, "cannot hold a new file", "-o")
+        assert "model lambert" not in r.stdout
+    finally:
+        subprocess.run(["umount", str(full)], capture_output=True)

@@ -25,7 +25,7 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from ..atomic import write_text
+from ..atomic import special, write_text
 from ..errors import BrdfError
 
 
@@ -174,6 +174,8 @@ def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False)
     path = os.fspath(path)
     if not path.lower().endswith(_TEXTURE_SUFFIXES):
         raise BrdfError(f"{path}: texture must be PNG, JPEG, BMP or TGA")
+    if special(path) is not None:
+        raise BrdfError(f"{path}: is {special(path)}, not a texture file")
     try:
         with Image.open(path) as im:
             if im.mode.startswith("I"):  # 16-bit greyscale (Pillow's "I;16" or "I"): its own range, not 8 bits
@@ -429,6 +431,8 @@ def load_obj(path: str | os.PathLike) -> Mesh:
     Normals and UVs are used only when every face corner has them.
     """
     path = os.fspath(path)
+    if special(path) not in (None, "a folder"):
+        raise BrdfError(f"{path}: is {special(path)}, not an OBJ file")
     try:
         with open(path, "rb") as fh:
             data = fh.read()
