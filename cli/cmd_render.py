@@ -126,9 +126,11 @@ def _scene(args):
     scale = _numbers(args.scale, "--scale", (1, 3))
     transform = Transform(_numbers(args.position, "--position"), scale if len(scale) == 3 else scale * 3,
                           _numbers(args.rotate, "--rotate") if args.rotate else base.objects[0].transform.rotation)
-    maps = dict(albedo_map=load_texture(args.albedo_map) if args.albedo_map else None,
-                roughness_map=load_texture(args.roughness_map, srgb=False, grey=True) if args.roughness_map else None,
-                specular_map=load_texture(args.specular_map) if args.specular_map else None)
+    mem = args.max_memory
+    maps = dict(albedo_map=load_texture(args.albedo_map, max_memory=mem) if args.albedo_map else None,
+                roughness_map=load_texture(args.roughness_map, srgb=False, grey=True, max_memory=mem)
+                if args.roughness_map else None,
+                specular_map=load_texture(args.specular_map, max_memory=mem) if args.specular_map else None)
     return Scene((Object(base.objects[0].shape, transform, **maps),))
 
 

@@ -690,3 +690,28 @@ def test_a_folder_that_cannot_hold_a_new_file_is_found_before_the_work(tmp_path)
         assert "model lambert" not in r.stdout
     finally:
         subprocess.run(["umount", str(full)], capture_output=True)
+
+
+def _png_header_only(path, w, h):
+    """A PNG whose header claims w x h pixels and holds almost none."""
+    import struct
+    import zlib
+
+    def chunk(t, d):
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 10)) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("size, extra, needles", [
+    ((60_000, 60_000), [], ["60000 x 60000 pixels", "more than the memory available now"]),
+    ((4_000, 4_000), ["--max-memory", "64M"], ["4000 x 4000 pixels", "the limit --max-memory"]),
+])
+def test_a_texture_is_judged_by_its_header_before_it_is_decoded(tmp_path, size, extra, needles):
+    fit = _fit_file(tmp_path)
+    _png_header_only(tmp_path / "huge.png", *size)
+    r = run_cli("render", fit, "--albedo-map", tmp_path / "huge.png", *extra, "-o", tmp_path / "r.png",
+                "--size", "32,32")
+    _one_line_error(r, *needles)
+    assert not (tmp_path / "r.png").exists()

@@ -163,21 +163,32 @@ class Texture:
 _TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tga")
 
 
-def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False) -> Texture:
+def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False, max_memory=None) -> Texture:
     """Read a PNG, JPEG, BMP or TGA texture with Pillow.
 
     ``srgb`` decodes the sRGB transfer curve (albedo maps); data maps such as
     roughness are read linearly (``srgb=False``).  ``grey`` keeps one channel.
+    The memory the decoded texture needs is estimated from the file's header
+    and checked against ``max_memory`` (else what is free) before any pixel is
+    decoded.
     """
     from PIL import Image, UnidentifiedImageError
+
+    from ..resources import check
 
     path = os.fspath(path)
     if not path.lower().endswith(_TEXTURE_SUFFIXES):
         raise BrdfError(f"{path}: texture must be PNG, JPEG, BMP or TGA")
     if special(path) is not None:
         raise BrdfError(f"{path}: is {special(path)}, not a texture file")
+    bomb = Image.MAX_IMAGE_PIXELS
     try:
+        Image.MAX_IMAGE_PIXELS = None  # the size is judged here, by the memory it needs, before decoding
         with Image.open(path) as im:
+            Image.MAX_IMAGE_PIXELS = bomb
+            w, h = im.size
+            # the decoded image, its float32 copy and the sRGB curve's temporary, per channel kept
+            check(w * h * (1 if grey else 3) * 12, f"the texture {path} ({w} x {h} pixels)", None, max_memory)
             if im.mode.startswith("I"):  # 16-bit greyscale (Pillow's "I;16" or "I"): its own range, not 8 bits
                 data = np.asarray(im).astype(np.float32)
                 if data.size and (data.min() < 0 or data.max() > 65535):
@@ -192,6 +203,8 @@ def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False)
         raise BrdfError(f"{path}: no such texture file") from None
     except (UnidentifiedImageError, OSError) as e:
         raise BrdfError(f"{path}: cannot read texture ({e})") from None
+    finally:
+        Image.MAX_IMAGE_PIXELS = bomb
     if srgb:
         data = np.where(data <= 0.04045, data / 12.92, ((data + 0.055) / 1.055) ** 2.4).astype(np.float32)
     return Texture(data, os.path.basename(path))
