@@ -111,6 +111,48 @@ def _remove_stale(path: Path) -> None:
 
 
 @contextlib.contextmanager
+def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
+    """:func:`atomic_path` for files that belong together (a data file and its sidecar): all or none.
+
+    Each is written to its temporary path; only when every one is written are
+    they renamed, and a rename that fails removes the files renamed before it,
+    so that no file is left without its partner.
+    """
+    with contextlib.ExitStack() as stack:
+        temps = [stack.enter_context(_staged(Path(p))) for p in paths]
+        yield temps
+        done: list[Path] = []
+        try:
+            for tmp, path in zip(temps, paths):
+                if tmp != Path(path):  # a device is written through
+                    os.chmod(tmp, 0o666 & ~_UMASK)
+                    os.replace(tmp, path)
+                    done.append(Path(path))
+        except BaseException:
+            for path in done:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            raise
+
+
+@contextlib.contextmanager
+def _staged(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path``, removed on the way out unless it was renamed (:func:`atomic_paths`)."""
+    check_output(path)
+    if _device(path):
+        yield path
+        return
+    _remove_stale(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
+@contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", encoding: str | None = "utf-8", newline: str | None = "\n"):
     """Open a temporary file beside ``path`` for writing; rename it to ``path`` on success.
 

@@ -41,7 +41,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from . import io as bio
-from .atomic import write_text
+from .atomic import atomic_paths, write_text
 from .errors import BrdfError
 from .models import Model, as_param_arrays, check_channel_counts, get_model
 from .angles import to_dirs
@@ -398,11 +398,12 @@ def write_generated(path, samples: SampleSet, truth: Mapping, digits: int = 9) -
         raise BrdfError(f"{os.fspath(path)}: the folder '{path.parent}' does not exist")
     text = to_json(truth) + "\n"
     tpath = truth_path(path)
-    if kind == ".csv":
-        bio.write_csv(path, samples, digits=digits, comments=[
-            f"brdffit generate: model {truth['model']}, geometry {truth['geometry']['name']}, seed {truth['seed']}",
-            "truth (parameters, geometry, noise): the .truth.json file of the same name"])
-    else:
-        bio.write_merl(path, samples)
-    write_text(tpath, text)
+    with atomic_paths(path, tpath) as (tmp, ttmp):  # both or neither: a scan without its truth is no use
+        if kind == ".csv":
+            bio.write_csv(tmp, samples, digits=digits, comments=[
+                f"brdffit generate: model {truth['model']}, geometry {truth['geometry']['name']}, "
+                f"seed {truth['seed']}", "truth (parameters, geometry, noise): the .truth.json file of the same name"])
+        else:
+            bio.write_merl(tmp, samples)
+        write_text(ttmp, text)
     return path, tpath

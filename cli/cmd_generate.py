@@ -58,6 +58,7 @@ def run(args):
     from .common import output_file
 
     out = Path(output_file(args.output, (".csv", ".binary"), "-o"))
+    output_file(str(synth.truth_path(out)), (".json",), "-o (its truth file)")  # both before the work
     io.check_digits(args.digits)  # before the data are made
     options = {k: getattr(args, k) for k in GEOMETRY_OPTIONS if getattr(args, k) is not None}
     if out.suffix.lower() == ".binary" and (args.geometry != "merl" or options.get("rotate")):

@@ -715,3 +715,25 @@ def test_a_texture_is_judged_by_its_header_before_it_is_decoded(tmp_path, size, 
                 "--size", "32,32")
     _one_line_error(r, *needles)
     assert not (tmp_path / "r.png").exists()
+
+
+def test_generate_checks_its_truth_file_before_the_work_and_writes_both_or_neither(tmp_path, monkeypatch):
+    os.mkfifo(tmp_path / "x.truth.json")  # the sidecar's name is taken by something no file may replace
+    r = run_cli("generate", "--model", "lambert", "--geometry", "hemisphere", "--n", "50", "-o", tmp_path / "x.csv")
+    _one_line_error(r, "x.truth.json", "is a FIFO")
+    assert sorted(os.listdir(tmp_path)) == ["x.truth.json"]
+    # a sidecar that fails as it is renamed takes the data file with it
+    os.unlink(tmp_path / "x.truth.json")
+    s, truth = synth.generate("lambert", {}, "hemisphere", seed=0, n=50)
+    real = os.replace
+
+    def fail_on_truth(src, dst):
+        if str(dst).endswith(".truth.json"):
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", fail_on_truth)
+    with pytest.raises(OSError):
+        synth.write_generated(tmp_path / "y.csv", s, truth)
+    monkeypatch.undo()
+    assert sorted(os.listdir(tmp_path)) == []
