@@ -568,6 +568,12 @@ def _get_model(name: str) -> Model:
     if len(parts) > 1 and all(s in known for s in parts):
         return sum_of(*(known[s] for s in parts))
     bad = next((s for s in parts if s not in known), name)
+    import difflib
+
+    near = difflib.get_close_matches(bad.lower(), list(_REGISTRY), n=3, cutoff=0.6)
+    if near:
+        raise BrdfError(f"unknown model '{bad}': did you mean {' or '.join(repr(m) for m in near)}? "
+                        "(brdffit models lists them all)")
     raise BrdfError(f"unknown model '{bad}' (known: {', '.join(_REGISTRY)}; sums as 'lambert+ggx')")
 
 

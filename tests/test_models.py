@@ -411,3 +411,12 @@ def test_cli_bad_input_one_line(args, needle):
     assert r.returncode == 2
     assert needle in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("typo, meant", [("cook_torance", "cook_torrance"), ("GGX", "ggx"), ("blin_phong", "blinn_phong"),
+                                         ("lambert+ggx_conductr", "ggx_conductor")])
+def test_a_misspelled_model_gets_a_suggestion_not_the_whole_list(typo, meant):
+    with pytest.raises(BrdfError) as e:
+        brdffit.get_model(typo)
+    msg = str(e.value)
+    assert f"did you mean '{meant}'" in msg and "known:" not in msg, msg
