@@ -30,13 +30,14 @@ def add_parser(sub):
     p.add_argument("--ambient", default="0.02", metavar="V|R,G,B", help="ambient radiance (default 0.02)")
     p.add_argument("--background", default="0", metavar="V|R,G,B", help="background radiance (default 0)")
     p.add_argument("--exposure", type=float, default=0.0, metavar="STOPS", help="exposure in stops (default 0)")
-    p.add_argument("--tone", default="reinhard", choices=["linear", "reinhard", "aces"], help="tone curve")
+    p.add_argument("--tone", default="reinhard", choices=["linear", "reinhard", "aces"],
+                   help="tone curve (default reinhard)")
     p.add_argument("--eye", default=None, metavar="X,Y,Z", help="camera position (default 0,0,3.5)")
-    p.add_argument("--target", default="0,0,0", metavar="X,Y,Z", help="camera look-at point")
+    p.add_argument("--target", default="0,0,0", metavar="X,Y,Z", help="camera look-at point (default 0,0,0)")
     p.add_argument("--fov", type=float, default=40.0, metavar="DEG", help="vertical field of view (default 40)")
-    p.add_argument("--position", default="0,0,0", metavar="X,Y,Z", help="object position")
-    p.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="object scale")
-    p.add_argument("--rotate", default=None, metavar="RX,RY,RZ", help="object rotation, degrees (x, then y, then z)")
+    p.add_argument("--position", default="0,0,0", metavar="X,Y,Z", help="object position (default 0,0,0)")
+    p.add_argument("--scale", default="1", metavar="S|SX,SY,SZ", help="object scale (default 1)")
+    p.add_argument("--rotate", default=None, metavar="RX,RY,RZ", help="object rotation, degrees (x, then y, then z; default: the scene's own)")
     p.add_argument("--albedo-map", metavar="IMAGE", help="albedo texture (PNG, JPEG, BMP, TGA; sRGB)")
     p.add_argument("--roughness-map", metavar="IMAGE", help="roughness texture (grey, linear)")
     p.add_argument("--specular-map", metavar="IMAGE", help="specular colour texture (sRGB)")
@@ -186,9 +187,10 @@ def run(args):
         for name, img in gbuffer_images(r.gbuffer, entries[0].model, entries[0].params).items():
             write_png(os.path.join(args.gbuffer, f"{name}.png"), img)
     t_write = time.perf_counter() - t0
-    w, h = size
+    h, w = png.shape[:2]  # the image as written: a comparison is its panels side by side with their labels
     what = ", ".join(e.label for e in entries)
-    print(f"wrote {out}" + (f" and {exr}" if exr else "") + f" ({w}x{h}, {what})")
+    panels = f"; {len(entries)} panels of {size[0]}x{size[1]}" if len(entries) > 1 else ""
+    print(f"wrote {out}" + (f" and {exr}" if exr else "") + f" ({w}x{h}{panels}, {what})")
     if args.time:
         print(f"frames: {', '.join(f'{t * 1e3:.1f} ms' for t in times)} (first includes compilation); "
               f"geometry passes {r.geometry_passes}, lighting passes {r.lighting_passes}, "

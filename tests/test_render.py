@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import ROOT, run_cli
 
 import brdffit
 from brdffit.errors import BrdfError
@@ -493,3 +494,18 @@ def test_cli_bad_input_is_one_line_exit_2_and_leaves_no_file(tmp_path, capsys):
         lines = err.strip().splitlines()
         assert rc == 2 and len(lines) == 1 and what in lines[0], (args, err)
         assert sorted(os.listdir(tmp_path)) == files, args
+
+
+def test_render_says_the_size_of_the_image_it_wrote(tmp_path):
+    """A comparison is its panels side by side with their labels: the message gives the written size."""
+    from PIL import Image
+
+    fit = tmp_path / "fit.json"
+    r = run_cli("fit", os.path.join(ROOT, "data_synthetic", "red_plastic.csv"), "--model", "lambert,phong", "-o", fit)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "c.png"
+    r = run_cli("render", fit, "--compare", "--size", "64,48", "-o", out)
+    assert r.returncode == 0, r.stderr
+    with Image.open(out) as im:
+        w, h = im.size
+    assert f"({w}x{h}; 2 panels of 64x48," in r.stdout and (w, h) != (64, 48), r.stdout
