@@ -423,3 +423,13 @@ def test_both_spellings_of_the_entry_point(tmp_path):
     assert brdffit.export(entry, "mitsuba", tmp_path / "a.xml").exact
     assert brdffit.export.export(entry, "mitsuba", tmp_path / "b.xml").exact
     assert callable(brdffit.export) and bm.is_exact(brdffit.get_model("lambert+mitsuba_roughplastic"))
+
+
+def test_an_export_whose_sample_file_is_gone_says_so_plainly(tmp_path):
+    fit = {"format": 1, "model": "cook_torrance", "channels": list(RGB), "source": str(tmp_path / "gone.csv"),
+           "params": {"kd": [0.5, 0.3, 0.2], "f0": [0.04, 0.04, 0.04], "roughness": 0.3}}
+    (tmp_path / "f.json").write_text(json.dumps(fit))
+    r = run_cli("export", tmp_path / "f.json", "--format", "gltf", "-o", tmp_path / "m.gltf")
+    assert r.returncode == 0, r.stderr
+    warned = [line for line in r.stderr.splitlines() if "warning" in line]
+    assert len(warned) == 1 and "gone.csv is gone" in warned[0] and "--samples" in warned[0], r.stderr

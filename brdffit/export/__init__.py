@@ -157,7 +157,11 @@ def directions(model: Model, fitfile: FitFile | None, samples=None) -> tuple[np.
     src = os.fspath(samples) if samples is not None else (fitfile.source if fitfile else None)
     if src is not None:
         if samples is None and not os.path.exists(src):
-            src = None  # the fit's sample file has moved: fall back to the grid
+            import warnings
+
+            warnings.warn(f"the fit's sample file {src} is gone: the target is fitted over a gonioreflectometer "
+                          "grid instead of its directions (give the file with --samples)", stacklevel=3)
+            src = None
         else:
             s = io.load_samples(src)
             return (*_stride(s.wi, s.wo), src)
