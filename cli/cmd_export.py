@@ -11,7 +11,7 @@ def add_parser(sub):
                        "posterior as ArviZ netCDF")
     p.add_argument("fit", help="FIT.json written by brdffit fit")
     p.add_argument("--format", "-f", required=True, metavar="FORMAT",
-                   help="mitsuba (.xml and the mi.load_dict dictionary .dict.json), gltf (.gltf), mtlx (.mtlx) or "
+                   help="mitsuba (.xml and the mi.load_dict dictionary .dict.json), gltf (.gltf or .glb: the material on a sphere), mtlx (.mtlx) or "
                         "arviz (.nc: the --mcmc chain as arviz.InferenceData)")
     p.add_argument("--output", "-o", required=True, metavar="OUT", help="the file to write")
     p.add_argument("--samples", metavar="FILE", help="sample file whose directions a nearest target is fitted "

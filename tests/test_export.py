@@ -433,3 +433,29 @@ def test_an_export_whose_sample_file_is_gone_says_so_plainly(tmp_path):
     assert r.returncode == 0, r.stderr
     warned = [line for line in r.stderr.splitlines() if "warning" in line]
     assert len(warned) == 1 and "gone.csv is gone" in warned[0] and "--samples" in warned[0], r.stderr
+
+
+@pytest.mark.parametrize("suffix", [".gltf", ".glb"])
+def test_a_gltf_export_shows_the_material_on_a_sphere(tmp_path, suffix):
+    """A viewer opening the file finds a scene: a sphere whose faces point outward, using the material."""
+    import trimesh
+    from pygltflib import GLTF2
+
+    from brdffit.export import gltf
+
+    fit = {"format": 1, "model": "gltf", "channels": list(RGB),
+           "params": {"base_color": [0.6, 0.3, 0.2], "metallic": 0.0, "roughness": 0.4}}
+    (tmp_path / "f.json").write_text(json.dumps(fit))
+    out = tmp_path / f"m{suffix}"
+    r = run_cli("export", tmp_path / "f.json", "--format", "gltf", "-o", out)
+    assert r.returncode == 0, r.stderr
+    g = GLTF2().load(str(out))
+    assert g.scene == 0 and g.scenes[0].nodes == [0] and g.meshes[g.nodes[0].mesh].primitives[0].material == 0
+    np.testing.assert_allclose(gltf.read_params(out)["base_color"], [0.6, 0.3, 0.2], rtol=1e-6)
+    mesh = trimesh.load(str(out), force="mesh")
+    tri = mesh.triangles
+    signed = np.sum(tri[:, 0] * np.cross(tri[:, 1], tri[:, 2])) / 6.0  # > 0 when the faces are wound outward
+    assert 4.1 < signed < 4.19, signed  # a unit sphere: 4.19
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    outward = np.sum(mesh.face_normals * mesh.triangles_center, axis=1) > 0
+    assert np.all(outward[area > 1e-9])

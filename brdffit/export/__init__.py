@@ -39,7 +39,8 @@ from ..results import FitEntry, FitFile, FitResult, load_fit, material
 #: format -> (what it writes, the suffixes its output may have)
 FORMATS = {
     "mitsuba": ("Mitsuba 3 scene-description XML (and the mi.load_dict dictionary as .dict.json)", (".xml",)),
-    "gltf": ("glTF 2.0 material (.gltf, metallic-roughness with KHR_materials_*)", (".gltf",)),
+    "gltf": ("glTF 2.0 material on a sphere (.gltf, or binary .glb; metallic-roughness with KHR_materials_*)",
+             (".gltf", ".glb")),
     "mtlx": ("MaterialX document (open_pbr_surface or standard_surface)", (".mtlx",)),
     "arviz": ("the MCMC posterior as arviz.InferenceData (netCDF)", (".nc",)),
 }

@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from ..atomic import write_text
+from ..atomic import write_bytes, write_text
 from ..errors import BrdfError
 from ..models import get_model
 from ..results import FitEntry
@@ -73,9 +73,28 @@ def material_json(target: Target, name: str, meta: dict) -> tuple[dict, list[str
     return mat, sorted(ext)
 
 
-def document(target: Target, meta: dict, name: str = "material"):
-    """A pygltflib ``GLTF2`` holding the material."""
-    from pygltflib import GLTF2, Asset, Material
+def sphere(n_lat: int = 48, n_lon: int = 96) -> dict:
+    """A UV sphere of radius 1 about the origin, y up: float32 POSITION, NORMAL, TANGENT (along +u, w = 1) and
+    TEXCOORD_0 per vertex, uint32 indices counter-clockwise seen from outside (glTF's front faces)."""
+    t, p = np.meshgrid(np.linspace(0.0, np.pi, n_lat + 1), np.linspace(0.0, 2.0 * np.pi, n_lon + 1), indexing="ij")
+    pos = np.stack([np.sin(t) * np.cos(p), np.cos(t), np.sin(t) * np.sin(p)], -1).reshape(-1, 3)
+    tangent = np.stack([-np.sin(p), np.zeros_like(p), np.cos(p), np.ones_like(p)], -1).reshape(-1, 4)
+    uv = np.stack([p / (2.0 * np.pi), t / np.pi], -1).reshape(-1, 2)
+    a = (np.arange(n_lat)[:, None] * (n_lon + 1) + np.arange(n_lon)[None, :]).ravel()
+    b = a + n_lon + 1
+    faces = np.concatenate([np.stack([a, a + 1, b], 1), np.stack([a + 1, b + 1, b], 1)])
+    return {"POSITION": pos.astype(np.float32), "NORMAL": pos.astype(np.float32),
+            "TANGENT": tangent.astype(np.float32), "TEXCOORD_0": uv.astype(np.float32),
+            "indices": faces.astype(np.uint32).ravel()}
+
+
+def document(target: Target, meta: dict, name: str = "material", binary: bool = False):
+    """A pygltflib ``GLTF2`` holding the material on a sphere (:func:`sphere`), so that a viewer opening the
+    file shows it: the mesh's data embedded (a data URI), or as the binary chunk of a ``.glb`` (``binary``)."""
+    import base64
+
+    from pygltflib import (ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, FLOAT, GLTF2, SCALAR, UNSIGNED_INT, VEC2, VEC3, VEC4,
+                           Accessor, Asset, Attributes, Buffer, BufferView, Material, Mesh, Node, Primitive, Scene)
 
     from .. import __version__
 
@@ -84,13 +103,44 @@ def document(target: Target, meta: dict, name: str = "material"):
     g.materials.append(Material.from_dict(mat))
     if used:
         g.extensionsUsed = list(used)
+    geo = sphere()
+    blob, attributes = b"", {}
+    kinds = {"POSITION": VEC3, "NORMAL": VEC3, "TANGENT": VEC4, "TEXCOORD_0": VEC2, "indices": SCALAR}
+    for key, arr in geo.items():
+        view = BufferView(buffer=0, byteOffset=len(blob), byteLength=arr.nbytes,
+                          target=ELEMENT_ARRAY_BUFFER if key == "indices" else ARRAY_BUFFER)
+        g.bufferViews.append(view)
+        acc = Accessor(bufferView=len(g.bufferViews) - 1, componentType=UNSIGNED_INT if key == "indices" else FLOAT,
+                       count=len(arr) if arr.ndim > 1 else arr.size, type=kinds[key])
+        if key == "POSITION":  # required of positions
+            acc.min, acc.max = arr.min(axis=0).tolist(), arr.max(axis=0).tolist()
+        g.accessors.append(acc)
+        attributes[key] = len(g.accessors) - 1
+        blob += arr.tobytes()  # every array is 4-byte aligned (float32, uint32)
+    indices = attributes.pop("indices")
+    g.meshes.append(Mesh(name="sphere", primitives=[Primitive(attributes=Attributes(**attributes), indices=indices,
+                                                              material=0)]))
+    g.nodes.append(Node(mesh=0, name=name))
+    g.scenes.append(Scene(nodes=[0]))
+    g.scene = 0
+    if binary:
+        g.buffers.append(Buffer(byteLength=len(blob)))
+        g.set_binary_blob(blob)
+    else:
+        g.buffers.append(Buffer(byteLength=len(blob),
+                                uri="data:application/octet-stream;base64," + base64.b64encode(blob).decode()))
     return g
 
 
 def write(target: Target, out: str, meta: dict, name: str = "material"):
-    g = document(target, meta, name)
-    text = g.to_json()
-    write_text(out, text if text.endswith("\n") else text + "\n")
+    """Write the material on a sphere: ``.gltf`` (JSON, the mesh embedded) or ``.glb`` (binary)."""
+    binary = out.lower().endswith(".glb")
+    g = document(target, meta, name, binary)
+    if binary:
+        write_bytes(out, b"".join(bytes(b) for b in g.save_to_bytes()))
+    else:
+        text = g.to_json()
+        write_text(out, text if text.endswith("\n") else text + "\n")
     return [out], g
 
 
