@@ -509,3 +509,36 @@ def test_render_says_the_size_of_the_image_it_wrote(tmp_path):
     with Image.open(out) as im:
         w, h = im.size
     assert f"({w}x{h}; 2 panels of 64x48," in r.stdout and (w, h) != (64, 48), r.stdout
+
+
+_CUBE = """v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1
+f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n"""
+
+
+def _outward(mesh):
+    centre = mesh.vertices.mean(axis=0)
+    tri = mesh.vertices[mesh.faces]
+    return np.einsum("ij,ij->i", tri.mean(axis=1) - centre, mesh.normals[mesh.faces[:, 0]]) > 0
+
+
+def test_an_obj_without_normals_is_flat_shaded():
+    """Each face keeps its own normal: averaged over shared vertices, a cube's normals round it into a blob."""
+    from brdffit.render.scene import parse_obj
+
+    m = parse_obj(_CUBE, "cube.obj")
+    tri = m.vertices[m.faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    face_n /= np.linalg.norm(face_n, axis=1, keepdims=True)
+    for k in range(3):
+        np.testing.assert_allclose(m.normals[m.faces[:, k]], face_n, atol=1e-6)
+    assert np.all(_outward(m))
+
+
+def test_an_obj_wound_inward_is_turned_around_with_a_warning():
+    from brdffit.render.scene import parse_obj
+
+    rev = "\n".join(line if not line.startswith("f") else "f " + " ".join(line.split()[1:][::-1])
+                    for line in _CUBE.splitlines())
+    with pytest.warns(UserWarning, match="rev.obj: its faces are wound clockwise"):
+        m = parse_obj(rev, "rev.obj")
+    assert np.all(_outward(m))

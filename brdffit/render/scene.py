@@ -436,6 +436,9 @@ def default_lights() -> tuple[Light, ...]:
 def load_obj(path: str | os.PathLike) -> Mesh:
     """Read a Wavefront OBJ file: ``v``, ``vt``, ``vn`` and ``f`` (polygons are fan-triangulated).
 
+    A file without normals is flat-shaded (face normals), its faces turned to face outward where they are wound
+    clockwise (with a warning).
+
     Our own parser rather than trimesh's loader, because an error must name its
     line (trimesh drops or reindexes bad faces silently), and because corners
     with separate position, UV and normal indices (``f 1/4/2``) are split into
@@ -600,6 +603,32 @@ def _obj_fast(text: str):
     return pos, tex, nor, c, np.stack([o, o + k, o + k + 1], axis=1)
 
 
+def _flat(corners: np.ndarray, uv_corners: np.ndarray | None, name: str) -> Mesh:
+    """A mesh of a file without normals, flat-shaded: each face its own three vertices with its face normal.
+    Averaging normals over shared vertices would round every edge of a faceted model into a blob.
+
+    Faces wound clockwise seen from outside (the signed volume negative) would face away from the viewer:
+    they are turned around, with a warning.
+    """
+    import warnings
+
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    centre = corners.reshape(-1, 3).mean(axis=0)
+    volume = float(np.sum(np.einsum("ij,ij->i", corners[:, 0] - centre, np.cross(e1, e2)))) / 6.0
+    area = float(np.sum(np.linalg.norm(np.cross(e1, e2), axis=1))) / 2.0
+    if volume < -1e-6 * max(area, 1e-30) ** 1.5:
+        warnings.warn(f"{name}: its faces are wound clockwise (they face inward): turned around to face outward",
+                      stacklevel=4)
+        corners = corners[:, ::-1]
+        uv_corners = None if uv_corners is None else uv_corners[:, ::-1]
+    n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    vertices = corners.reshape(-1, 3)
+    normals = np.repeat(n, 3, axis=0)
+    faces = np.arange(len(vertices)).reshape(-1, 3)
+    uvs = None if uv_corners is None else uv_corners.reshape(-1, 2)
+    return Mesh(vertices, faces, normals, uvs, name=name)
+
+
 def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
     """Parse OBJ text; errors are one line naming ``name:LINE``.
 
@@ -620,6 +649,8 @@ def parse_obj(text: str, name: str = "mesh.obj") -> Mesh:
         key = key * (len(tv) + 1) + c[:, 1]
     if has_n:
         key = key * (len(nv) + 1) + c[:, 2]
+    if not has_n:
+        return _flat(pv[c[tris, 0]], tv[c[tris, 1]] if has_uv else None, name)
     _, first_corner, inverse = np.unique(key, return_index=True, return_inverse=True)
     vertices = pv[c[first_corner, 0]]
     faces = inverse.reshape(-1)[tris]
