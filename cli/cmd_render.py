@@ -24,7 +24,8 @@ def add_parser(sub):
     p.add_argument("--compare", action="store_true",
                    help="render every fit of each file, and every --model, side by side under the same light, "
                         "labelled (without it a file of several fits renders its best one)")
-    p.add_argument("--scene", default="sphere", metavar="sphere|plane|PATH.obj", help="what to draw (default sphere); an OBJ without normals is flat-shaded (face normals)")
+    p.add_argument("--scene", default="sphere", metavar="sphere|plane|PATH.obj",
+                   help="what to draw (default sphere); an OBJ without normals is flat-shaded (face normals)")
     p.add_argument("--size", default="512,512", metavar="W,H", help="image size in pixels (default 512,512)")
     p.add_argument("--light", action="append", default=[], metavar="SPEC", help=LIGHT_HELP)
     p.add_argument("--ambient", default="0.02", metavar="V|R,G,B", help="ambient radiance (default 0.02)")
