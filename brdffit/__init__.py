@@ -50,6 +50,7 @@ def __getattr__(name):
         "render": ("render", "render"),
         "viewer": ("viewer", "viewer"),
         "export": ("export", "export"),
+        "Planner": ("plan", "Planner"),
     }
     if name in lazy:
         import importlib
@@ -61,4 +62,4 @@ def __getattr__(name):
 
 __all__ = ["BrdfError", "Layout", "Model", "Param", "get_model", "list_models", "parse_assignments",
            "spherical_to_dir", "sum_of", "fit", "FitResult", "SampleSet", "load_fit", "load_samples", "render",
-           "save_fit", "viewer"]
+           "save_fit", "viewer", "Planner"]

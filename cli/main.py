@@ -23,6 +23,7 @@ COMMANDS = {
     "bench": ".cmd_bench",
     "stress": ".cmd_stress",
     "export": ".cmd_export",
+    "plan": ".cmd_plan",
 }
 
 
