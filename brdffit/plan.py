@@ -657,6 +657,11 @@ class Planner:
     def n_values(self) -> int:
         return 0 if self.samples is None else int(np.count_nonzero(self.samples.mask))
 
+    def _labels(self, layout: Layout) -> tuple[str, ...]:
+        """The parameters' labels with the samples' channel names (kd[r], not kd[0])."""
+        names = self.samples.channels if self.samples is not None else ()
+        return Layout(layout.model, layout.n_channels, tuple(names) if len(names) == layout.n_channels else ()).labels
+
     def beliefs(self) -> tuple[Belief, ...]:
         """Each model's :class:`Belief` given the samples (computed once per set of samples)."""
         if self._beliefs is None:
@@ -753,7 +758,7 @@ class Planner:
         for name in dict.fromkeys(owner):
             k = owner == name
             out[name] = (float(np.max(se[k])), float(np.max(se[k] / np.maximum(np.abs(x[k]), 1e-300))))
-        for lab, v, e in zip(layout.labels, x, se):
+        for lab, v, e in zip(self._labels(layout), x, se):
             out[lab] = (float(e), float(e / max(abs(v), 1e-300)))
         app = math.sqrt(max(float(np.einsum("m,mpq,mqp->", b.w, a, sig[:, :p, :p])), 0.0))
         out["appearance"] = (app, app)
@@ -791,8 +796,8 @@ class Planner:
             var = np.einsum("m,mpp->p", b.w, b.sig)
             se = np.sqrt(np.maximum(var, 0.0))
             x = b.x[0]
-            fits.append(ModelState(b.model.name, dict(zip(layout.labels, map(float, x))),
-                                   dict(zip(layout.labels, map(float, se))),
+            labels = self._labels(layout)
+            fits.append(ModelState(b.model.name, dict(zip(labels, map(float, x))), dict(zip(labels, map(float, se))),
                                    bool(b.fit is not None and b.fit.converged), max(b.optima, 1),
                                    math.nan if b.fit is None else float(b.fit.bic)))
             if b not in judged:
