@@ -28,6 +28,7 @@ nav:
       - Preview rendering: rendering.md
       - Export to renderers: export.md
       - Folders and batches: batches.md
+      - Planning measurements: planning.md
       - The cache folder: caching.md
   - Benchmarks: benchmarks.md
   - API reference: api.md
