@@ -161,16 +161,15 @@ def baseline_fit(model: str, samples, x0) -> tuple[np.ndarray, int]:
 
 def fit_grid(grid: Grid, progress: bool = True) -> list[dict]:
     """One row per (model, method, sample count, noise): times, iterations, errors, ratios to the baseline."""
-    from tqdm import tqdm
-
     from .fitting import fit
     from .models import get_model
     from .params import Layout
+    from .progress import Progress
     from .stress import param_error
 
     rows = []
     total = len(grid.models) * len(grid.sizes) * len(grid.noises) * (len(grid.optimizers) + 1)
-    bar = tqdm(total=total, desc="bench: fits", disable=not progress)
+    bar = Progress(total, "bench: fits", "fit", enabled=progress)
     for model in grid.models:
         m = get_model(model)
         truth = NUMPY_MODELS[model][1]
@@ -460,9 +459,8 @@ def plot_throughput(rows: list[dict], path) -> None:
 
 def run(out_dir, quick: bool = False, progress: bool = True, grid: Grid | None = None) -> dict:
     """Run the benchmark into ``out_dir``; returns ``{section: rows}`` and the machine."""
-    from tqdm import tqdm
-
     from .atomic import write_text
+    from .progress import track
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -470,7 +468,7 @@ def run(out_dir, quick: bool = False, progress: bool = True, grid: Grid | None =
     t0 = time.perf_counter()
     res = {"fits": fit_grid(grid, progress)}
     steps = [("mcmc", mcmc_bench), ("render", render_bench), ("throughput", throughput_bench)]
-    for name, fn in tqdm(steps, desc="bench: mcmc, render, throughput", disable=not progress):
+    for name, fn in track(steps, "bench: mcmc, render, throughput", "stage", enabled=progress):
         res[name] = fn(grid)
     res["machine"] = {**machine(), "grid": "quick" if grid == QUICK else ("full" if grid == FULL else "custom"),
                       "seconds": round(time.perf_counter() - t0, 1)}

@@ -154,16 +154,15 @@ def fit_files(src: str, names: Sequence[str], out: str, options: Options, chunk:
     Reading runs in a thread ahead of the solves; returns the summary rows.
     ``progress(k)`` is called as k more inputs are done.
     """
-    from .fitting import OPTIMIZERS, fit, fit_batch
+    from .fitting import fit, fit_batch
     from .fitting.problem import bucket, check_enough_samples
     from .models import get_model
 
+    check_options(options)  # a task of its own (distributed) is checked as a whole folder is
     models = [get_model(m) for m in options.models]
     digest_opts = options.digest()
     fitopt = dict(options.fit)
     batchable = fitopt.get("optimizer", "auto") == "auto" and options.mcmc is None
-    if fitopt.get("optimizer", "auto") not in OPTIMIZERS:
-        raise BrdfError(f"unknown optimizer '{fitopt.get('optimizer')}' (known: {', '.join(OPTIMIZERS)})")
     q: queue.Queue = queue.Queue(maxsize=max(1, AHEAD * chunk))
     stop = threading.Event()
     thread = threading.Thread(target=_reader, args=(src, list(names), dict(options.read), q, stop), daemon=True)
@@ -246,14 +245,14 @@ def fit_files(src: str, names: Sequence[str], out: str, options: Options, chunk:
 
 
 def check_options(options: Options) -> None:
-    """The fit and MCMC options, checked before any file is read (each bad one was a failure of every file, named
-    by its library name, ``starts must be at least 1``, rather than one error naming the option)."""
-    from .fitting.api import _check_options
+    """The fit and MCMC options, checked before any file is read: a bad one is one error naming the option, not
+    a failure of every file."""
+    from .fitting.api import check_options as check_fit_options
     from .models import get_model
     from .resources import limit
 
     f = dict(options.fit)
-    _check_options(f.get("optimizer", "auto"), f.get("loss", "wls"), f.get("starts", 1), f.get("max_steps", 200),
+    check_fit_options(f.get("optimizer", "auto"), f.get("loss", "wls"), f.get("starts", 1), f.get("max_steps", 200),
                    f.get("seed", 0), f.get("loss_scale"))
     limit(f.get("max_memory"))
     models = [get_model(m) for m in options.models]
@@ -271,7 +270,7 @@ def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: 
     """Fit every sample file of ``src`` into the folder ``out`` (see the module docstring)."""
     from .fitting.api import whole
 
-    whole("chunk", chunk)  # 0 and -3 ran, as chunks of one
+    whole("chunk", chunk)  # 0 and -3 would run, as chunks of one
     check_options(options)
     names = sample_files(src)
     if not names:
@@ -289,9 +288,9 @@ def fit_folder(src: str, out: str, options: Options, chunk: int = 64, progress: 
             report.skipped += 1
         else:
             todo.append(name)
-    from tqdm.auto import tqdm
+    from .progress import Progress
 
-    bar = tqdm(total=len(todo), desc="fitting", unit="file", disable=not progress or not todo)
+    bar = Progress(len(todo), "fitting", "file", enabled=progress and bool(todo))
     if executor is None:
         rows = fit_files(src, todo, out, options, chunk, progress=bar.update)
     else:

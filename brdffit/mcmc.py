@@ -331,22 +331,34 @@ class _Interrupt:
 
 
 def _run(sampler, p0, steps, progress):
-    """Run the sampler ``steps`` steps, or with None until the chain is long enough (see CHECK_EVERY)."""
+    """Run the sampler ``steps`` steps, or with None until the chain is long enough (see CHECK_EVERY).
+
+    The progress counts steps up to ``steps`` or :data:`MAX_STEPS`, a maximum: a chain that is long enough
+    sooner ends there, and the progress says so."""
     import emcee
+
+    from .progress import Progress
 
     limit = MAX_STEPS if steps is None else steps
     old_tau = np.inf
-    with _Interrupt() as stop:
-        for _ in sampler.sample(p0, iterations=limit, progress=progress):
+    reason = None
+    with _Interrupt() as stop, Progress(limit, "mcmc", "step", enabled=progress) as bar:
+        for _ in sampler.sample(p0, iterations=limit, progress=False):
             if stop.hit is not None:
                 stop.deliver()
+            bar.update()
             it = sampler.iteration
             if steps is None and it % CHECK_EVERY == 0:
                 with np.errstate(invalid="ignore", divide="ignore"):  # a chain that never moved: 0 / 0
                     tau = np.asarray(emcee.autocorr.integrated_time(sampler.get_chain(), tol=0), float)
                 if np.all(np.isfinite(tau)) and it >= 50 * tau.max() and np.all(np.abs(old_tau - tau) < 0.01 * tau):
+                    reason = (f"the chain is long enough: {it / tau.max():.0f} autocorrelation times, its estimate "
+                              f"steady to 1% (emcee's rule: 50)")
                     break
                 old_tau = tau
+        if reason is None and steps is None:
+            reason = "the most steps; the chain is not yet 50 autocorrelation times long"
+        bar.close(reason)
     return sampler.iteration
 
 

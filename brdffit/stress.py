@@ -87,12 +87,12 @@ def value_and_grads_fn(model: Model):
 
 def nonfinite_counts(models=None, dtypes=(np.float64, np.float32), progress=False) -> list[dict]:
     """One row per model and dtype: evaluations made and non-finite values / gradients / negative values found."""
-    from tqdm import tqdm
+    from .progress import track
 
     models = list(models or [*list_models(), *SUMS])
     wi0, wo0 = stress_directions()
     rows = []
-    for name in tqdm(models, desc="stress: values and gradients", disable=not progress):
+    for name in track(models, "stress: values and gradients", "model", enabled=progress):
         m = get_model(name)
         layout = Layout(m, 1)
         fn = value_and_grads_fn(m)
@@ -213,7 +213,7 @@ def run_fit_case(case: FitCase, tolerance: float = RIGHT_TOLERANCE) -> dict:
 def run(models=None, fits=True, progress=False) -> dict:
     """The whole stress test: ``{"nonfinite": rows, "fits": rows, "nonfinite_total", "silently_wrong"}``; with
     ``models``, of those models alone (their hard fits too)."""
-    from tqdm import tqdm
+    from .progress import track
 
     # every name resolved before any work (an unknown one was refused after the progress bar had started), and
     # the hard fits limited to those models as well
@@ -222,7 +222,7 @@ def run(models=None, fits=True, progress=False) -> dict:
     fit_rows = []
     if fits:
         cases = [c for c in fit_cases() if names is None or c.model in names]
-        for case in tqdm(cases, desc="stress: hard fits", disable=not progress):
+        for case in track(cases, "stress: hard fits", "case", enabled=progress):
             fit_rows.append(run_fit_case(case))
     return {"nonfinite": rows, "fits": fit_rows, "nonfinite_total": sum(r["nonfinite"] for r in rows),
             "negative_total": sum(r["negative"] for r in rows),

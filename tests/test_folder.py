@@ -115,3 +115,17 @@ def test_dask_cluster_same_results_and_a_killed_worker_loses_nothing(tmp_path):
     for n in names:
         np.testing.assert_allclose(_x(out, n), _x(alone, n), rtol=1e-9, atol=1e-12)
     assert not [n for n in os.listdir(out) if ".tmp" in n]
+
+
+def test_a_task_with_bad_options_is_refused_before_any_file(tmp_path):
+    """:func:`folder.fit_files` (a task of a distributed folder) checks the options as :func:`folder.fit_folder`
+    does: one error naming the option, not a failure of every file."""
+    from brdffit.errors import OptionError
+
+    src = _folder(tmp_path / "in", k=2)
+    out = tmp_path / "out"
+    out.mkdir()
+    for fit, needle in (({"starts": 0}, "starts"), ({"optimizer": "newton"}, "unknown optimizer 'newton'")):
+        with pytest.raises(OptionError, match=needle):
+            folder.fit_files(str(src), ["m0.csv", "m1.csv"], str(out), folder.Options(("cook_torrance",), {}, fit))
+    assert os.listdir(out) == []

@@ -10,7 +10,8 @@ Modules, each one idea, depending only downward::
     uncertainty  covariance, bounds, identifiability (compiled), and their words
     solvers      the compiled functions, kept per spec and shape (and on disk)
     backends     optimistix, jaxopt, nlopt, scipy as thin adapters
-    api          fit and compare
+    search       the default fit's global search: scan, candidates, adaptive starts (one SearchState)
+    api          fit and compare, the options checked once
     batch        fit_batch: the same search, phase by phase for a chunk of sets, vmapped
 
 The default solver (``auto``) is variable projection when the model has
@@ -21,9 +22,10 @@ return a :class:`~brdffit.results.FitResult`.
 """
 
 from ..results import FitResult
-from .api import OPTIMIZERS, compare, fit, method_for, result_of
+from .api import OPTIMIZERS, compare, fit, result_of
 from .batch import fit_batch
 from .problem import LOSSES, Spec, check_enough_samples, default_loss_scale, predict, prepare_data, residuals
+from .search import method_for
 from .solution import RESULTS, Solution
 from .starts import initial_guess
 

@@ -22,13 +22,12 @@ from ..results import FitResult
 from ..samples import SampleSet
 from . import backends
 from .problem import LINEAR_LOSSES, Spec, bucket, check_enough_samples, check_loss, prepare_data
-from .search import FIRST, Outcome, profile_path, search, search_profile
+from .search import FIRST, Outcome, method_for, profile_path, search, search_profile
 from .search import prepare as prepare_search
 from .solution import RESULTS, Solution
 from .solvers import METHODS, scan_fn, solve_fn, summary_fn
 from .starts import design, from_unit, initial_guess
 from .uncertainty import identifiability_warnings, stderr_and_corr
-from .varpro import can_project, shared_basis
 
 OPTIMIZERS = {
     "auto": "variable projection where the model allows it, else lm",
@@ -49,7 +48,9 @@ def whole(option: str, value, least: int = 1) -> int:
     return int(value)
 
 
-def _check_options(optimizer: str, loss: str, starts, max_steps, seed=0, loss_scale=None) -> None:
+def check_options(optimizer: str, loss: str, starts, max_steps, seed=0, loss_scale=None) -> None:
+    """The options every fit takes (a single fit, a batch, a folder's), each refused with an
+    :class:`OptionError` naming it."""
     check_loss(loss)
     if optimizer not in OPTIMIZERS:
         raise OptionError("optimizer", f"unknown optimizer '{optimizer}' (known: {', '.join(OPTIMIZERS)})")
@@ -60,8 +61,8 @@ def _check_options(optimizer: str, loss: str, starts, max_steps, seed=0, loss_sc
 
 
 def check_loss_scale(loss_scale) -> None:
-    """A robust loss's scale: None (the default) or a positive finite number (0 gave loss nan; -1 and nan a fit
-    that said converged)."""
+    """A robust loss's scale: None (the default) or a positive finite number (0 gives a loss of nan; -1 and nan a
+    fit that says converged)."""
     if loss_scale is None:
         return
     try:
@@ -82,29 +83,14 @@ def check_memory(spec: Spec, n_samples: int, starts: int, sets: int, max_memory=
           "starts" if starts > FIRST else None, max_memory)
 
 
-def method_for(spec: Spec, optimizer: str) -> str:
-    """The solver ``optimizer`` means for this problem (``auto`` -> ``varpro`` or ``lm``).
-
-    ``auto`` projects where the basis is shared by all channels; with per-channel
-    parameters that are not affine (a conductor's eta and k) each channel has a
-    basis of its own, and LM over all parameters measured several times faster.
-    """
-    if optimizer == "auto":
-        return "varpro" if shared_basis(spec) else "lm"
-    if optimizer == "varpro" and not can_project(spec):
-        raise OptionError("optimizer", f"optimizer 'varpro' needs a model with affine colour parameters and loss "
-                                       f"wls or cosine ('{spec.model.name}' with loss '{spec.loss}' has not)")
-    return optimizer
-
-
 def _start(spec: Spec, samples: SampleSet, d_host: dict, x0: Mapping | None, seed: int) -> np.ndarray:
     layout = spec.layout
     if x0 is None:
         return initial_guess(spec, samples, d_host, scan_fn(spec), seed)
     if not isinstance(x0, Mapping):
         raise OptionError("x0", f"{{option}} is a dict of parameter values, not {type(x0).__name__}")
-    # names, numbers, bounds and channel counts checked (a name the model lacks was ignored, a start outside the
-    # box clipped, NaN solved from; a wrong channel count or a string raised numpy's and JAX's errors)
+    # names, numbers, bounds and channel counts checked here: unchecked, a name the model lacks would be ignored,
+    # a start outside the box clipped, NaN solved from, a wrong channel count or a string fail in numpy or JAX
     given = as_param_arrays(spec.model, x0, n_channels=spec.n_channels)
     full = broadcast_channels(spec.model, {**spec.model.defaults(), **given}, spec.n_channels)
     return layout.flatten({k: np.asarray(v) for k, v in full.items()})  # within the bounds: checked above
@@ -182,17 +168,17 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
     ``starts - 1`` starts over the parameter box, solved with them.  ``x0`` (a
     parameter dict) replaces the search by that one start.  ``loss_scale`` is
     the robust losses' scale (default: 1.345 sigma with sigmas, else from the
-    values' spread).  ``search_mode="guess"`` is the single data-driven start
-    of earlier versions (kept for the benchmark of alternatives).  The memory
+    values' spread).  ``search_mode="guess"`` is one data-driven start instead
+    of the search (for the benchmark of alternatives).  The memory
     the solve needs is estimated first and refused beyond what is free, or
     beyond ``max_memory`` (bytes or ``"4G"``).
     """
     model = get_model(model)
-    _check_options(optimizer, loss, starts, max_steps, seed, loss_scale)
+    check_options(optimizer, loss, starts, max_steps, seed, loss_scale)
     if search_mode not in SEARCHES:
         raise OptionError("search_mode", f"unknown search '{search_mode}' (known: {', '.join(SEARCHES)})")
     check_enough_samples(samples, model)
-    if not isinstance(use_weights, (bool, np.bool_)):  # "no" was true: the weights were used
+    if not isinstance(use_weights, (bool, np.bool_)):  # a string ("no") is true: it would use the weights
         raise OptionError("use_weights", f"{{option}} is True or False, not {use_weights!r}")
     spec = Spec(model, samples.n_channels, loss)
     check_memory(spec, samples.n, FIRST + starts - 1, 1, max_memory)
@@ -207,8 +193,8 @@ def fit(samples: SampleSet, model: str | Model, optimizer: str = "auto", loss: s
         d = d_host
     else:
         d_host = prepare_data(samples, loss, use_weights=use_weights, loss_scale=loss_scale)
-        # on the device once: passed as host arrays, every compiled call copied them again (measured 0.35 ms a
-        # call for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
+        # on the device once: passed as host arrays, every compiled call would copy them again (0.35 ms a call
+        # for 10,000 x 3 samples, three calls a fit); the search's host decisions read d_host
         d = jax.device_put(d_host)
     if searched:
         prepare_search(spec, d_host, 0 if extra is None else len(extra), method, max_steps, profile)

@@ -34,8 +34,8 @@ from ..samples import SampleSet
 from . import search as S
 from .problem import Spec, bucket, check_enough_samples, one_set, prepare_stack
 from .solvers import mapped_fn as _batched
-from .solvers import scan_fn, solve_fn, summary_fn
-from .starts import design, from_unit, to_unit
+from .solvers import solve_fn, summary_fn
+from .starts import design, from_unit
 from .uncertainty import eigen, stderr_and_corr
 
 
@@ -57,8 +57,8 @@ def _ways(n: int) -> int:
     """Parts of a chunk of ``n`` sets fitted side by side (:func:`_fit_parts`): :func:`threads`, or two halves
     where that does not divide ``n``, or one when ``n`` is odd.
 
-    Measured on 64 cook_torrance sets of 2,560 x 3 values on this 2-core machine: the solve of all 64 in one call
-    took 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
+    Measured on 64 cook_torrance sets of 2,560 x 3 values on a 2-core machine: the solve of all 64 in one call
+    takes 104 ms, two calls of 32 in two threads 55 ms.  XLA spreads only the large elementwise loops of one call
     over the cores; the many small steps of an iterative solve run on one, so independent sets are run side by
     side.
     """
@@ -68,40 +68,6 @@ def _ways(n: int) -> int:
     return k
 
 
-def _costs(spec: Spec, cands: np.ndarray, rows: dict, live: np.ndarray) -> np.ndarray:
-    """Scan costs (B, K, C) of per-set candidates (B, K, P) on stacked rows (of the ``live`` sets; the
-    padding's are 0)."""
-    c = np.asarray(_batched(scan_fn, spec, "scan")(live, S.pad_candidates(spec, cands), rows))[:, : cands.shape[1]]
-    return np.where(np.isfinite(c), c, np.inf)
-
-
-def _padded(a: np.ndarray, size: int) -> np.ndarray:
-    """``a`` (n, ...) padded to ``size`` rows with copies of its first."""
-    return a if len(a) == size else np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)])
-
-
-def batch_candidates(spec: Spec, sets, datas, stacked, rows, seed, max_steps, sharding, live, on_device=None):
-    """Per live set: (candidates, unit coordinates, local-minimum mask), as :func:`.search.candidates` gives
-    them."""
-    n = int(live.sum())
-    if spec.model.surrogate is not None:
-        bests = batch_search(S.surrogate_spec(spec), sets, datas, stacked, seed, max_steps, sharding=sharding,
-                             on_device=on_device, live=live)
-        cands = _padded(np.stack([S.surrogate_starts(spec, b.x) for b in bests]), len(live))
-        per = _costs(spec, cands, rows, live)
-        return [S.rank_surrogate(spec, c, p) for c, p in zip(cands[:n], per)]
-    w = S.wls_spec(spec)
-    if w is not None:
-        bests = batch_search(w, sets, datas, stacked, seed, max_steps, sharding=sharding, on_device=on_device,
-                             live=live)
-        return [(b.x[None], to_unit(spec.layout, b.x)[None], np.ones(1, bool)) for b in bests]
-    cands, unit, idx = S.grid_base(spec, rows, seed)
-    if idx.size == 0:
-        return [(c, unit, np.ones(1, bool)) for c in cands[:n]]
-    total = _costs(spec, cands, rows, live).sum(axis=-1)
-    return S.rank_grids(cands[:n], unit, total[:n], spec, idx)
-
-
 def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=None, method=None,
                  sharding=None, on_device=None, live=None) -> list[S.Outcome]:
     """:func:`.search.search` for every set of a chunk (``datas``: the sets' host data, ``stacked``: the same
@@ -109,26 +75,31 @@ def batch_search(spec: Spec, sets, datas, stacked, seed=0, max_steps=200, extra=
     the solves do not copy it again); ``live`` (B,): the sets that are not padding, a leading run (default
     all).  Returns the live sets' outcomes."""
     live = np.ones(len(sets), bool) if live is None else live
-    rows = S.scan_rows(stacked)
-    ranked = batch_candidates(spec, sets, datas, stacked, rows, seed, max_steps, sharding, live, on_device)
+
+    def searched(other: Spec) -> list[S.Outcome]:  # the surrogate's or wls problem's search, the whole chunk's
+        return batch_search(other, sets, datas, stacked, seed, max_steps, sharding=sharding, on_device=on_device,
+                            live=live)
+
+    ranked = S.candidates(spec, stacked, seed, searched, live)
     firsts = [S.first_starts(c, u, m, extra) for c, u, m in ranked]
     width = max(len(st) for st, _ in firsts)
-    # pad each set's starts to the widest with copies of its first start: a copy reaches the same optimum in
-    # the same steps, and is left out of the outcome below
-    starts = _padded(np.stack([_padded(st, width) for st, _ in firsts]), len(live))
+    # each set's starts padded to the widest with copies of its first start: a copy reaches the same optimum
+    # in the same steps, and is left out of the outcome below
+    starts = S.pad_sets(np.stack([S.pad_sets(st, width) for st, _ in firsts]), len(live))
     args = (starts, stacked if on_device is None else on_device)
+    method = S.method_for(spec, method)
     if sharding is not None:  # XLA partitions a vmapped solve over the devices
-        solve = solve_fn(spec, S._method(spec, method), max_steps, batched=True, continuation=False).fn
-        sol = solve(*jax.device_put(args, sharding))
+        sol = solve_fn(spec, method, max_steps, batched=True, continuation=False).fn(*jax.device_put(args, sharding))
     else:
-        sol = _batched(solve_fn, spec, "solve", S._method(spec, method), max_steps, False, False)(live, *args)
+        sol = _batched(solve_fn, spec, "solve", method, max_steps, False, False)(live, *args)
     xs, cost, steps, res = (np.asarray(a) for a in (sol.x, sol.cost, sol.steps, sol.result))
     cost = np.where(np.isfinite(cost), cost, np.inf)
     out = []
-    for i, ((st, first), (cands, unit, minima)) in enumerate(zip(firsts, ranked)):
-        n = len(st)
-        out.append(S.conclude(spec, sets[i], datas[i], datas[i], cands, unit, minima, first, xs[i, :n], cost[i, :n],
-                              steps[i, :n], res[i, :n], seed, max_steps, method))
+    for i, ((st, first), ranking) in enumerate(zip(firsts, ranked)):
+        n = len(st)  # the set's own starts, not the padding's copies
+        state = S.SearchState(spec, sets[i], datas[i], datas[i], ranking, first, seed, max_steps, method)
+        state.add(xs[i, :n], cost[i, :n], steps[i, :n], res[i, :n])
+        out.append(S.conclude(state))
     return out
 
 
@@ -136,13 +107,13 @@ def _fit_parts(prepare, fit_part, group: list, size: int, k: int) -> list:
     """``fit_part`` of ``k`` parts of ``group`` (``size`` sets, the padding included), each in a thread of its
     own from data to results; the parts share the live sets evenly and are padded to ``size // k``.
 
-    Split phase by phase (each compiled call on equal slices in threads), both threads waited for each other
-    after every compiled call, and a core stood idle while the host took its decisions between phases and
-    formatted the results.  A part of the sets per thread, from start to end, lets one thread's host work run
-    while the other's compiled calls do (XLA's calls release the GIL); each part's data are prepared here, the
-    second while the first part runs.  The compiled calls are the same (one part's sets each), so are the
-    results.  Measured on 100 cook_torrance sets of 2,500 x 3, alternating, median of 9 batches in three rounds:
-    103, 113, 128 ms against 115, 134, 139 ms.
+    Split phase by phase instead (each compiled call on equal slices in threads), the threads would wait for
+    each other after every compiled call, and a core would stand idle while the host takes its decisions
+    between phases and formats the results.  A part of the sets per thread, from start to end, lets one
+    thread's host work run while the other's compiled calls do (XLA's calls release the GIL); each part's data
+    are prepared here, the second while the first part runs.  The compiled calls are the same (one part's sets
+    each), so are the results.  Measured on 100 cook_torrance sets of 2,500 x 3, alternating, median of 9
+    batches in three rounds: 103, 113, 128 ms this way against 115, 134, 139 ms phase by phase.
 
     The padding (copies of a part's first set, skipped by the compiled calls) is shared out too: 100 sets run
     as two parts of 50 and 2 copies each, not 52 and 48 + 4, so that neither part waits for the other.
@@ -168,9 +139,9 @@ GRAIN = 8
 
 
 def _chunk_size(n_sets: int, chunk: int, fixed: bool) -> int:
-    """Sets per compiled call: equal chunks of at most ``chunk`` (with chunk 64, 100 sets ran as 2 x 56, where a
-    padded last chunk of 64 computed 128 and measured 0.39 s against 0.32 s), rounded up to a multiple of GRAIN so that any number
-    of sets compiles one of a few shapes; ``fixed`` (a stream): always ``chunk``."""
+    """Sets per compiled call: equal chunks of at most ``chunk`` (with chunk 64, 100 sets run as 2 x 56 in 0.32 s,
+    where a padded last chunk of 64 would compute 128 in 0.39 s), rounded up to a multiple of GRAIN so that any
+    number of sets compiles one of a few shapes; ``fixed`` (a stream): always ``chunk``."""
     if fixed:
         return chunk
     per = -(-n_sets // -(-n_sets // chunk))
@@ -205,16 +176,16 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
     every call to ``chunk`` sets, also a last, partial one, so that a stream of
     groups of any size reuses one compiled shape.  ``chunk`` is at most the
     sets per call; fewer are taken where that many would not fit in memory.
-    (Default 128: 100 cook_torrance sets of 2,500 x 3 in one chunk of 104
-    measured 0.18-0.23 s against 0.23-0.30 s for 2 x 56 with 64, alternating.)
+    (Default 128: 100 cook_torrance sets of 2,500 x 3 take 0.18-0.23 s in one
+    chunk of 104 against 0.23-0.30 s in 2 x 56 with 64, alternating.)
     """
     from ..resources import reuse_freed_memory
-    from .api import _check_options, check_memory, result_of, whole
+    from .api import check_memory, check_options, result_of, whole
 
     model = get_model(model)
     if not sets:
         return []
-    _check_options("auto", loss, starts, max_steps, seed, loss_scale)
+    check_options("auto", loss, starts, max_steps, seed, loss_scale)
     reuse_freed_memory()
     whole("chunk", chunk)
     for s in sets:
@@ -229,10 +200,10 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-    from tqdm.auto import tqdm
+    from ..progress import Progress
 
     results: list = [None] * len(sets)
-    bar = tqdm(total=len(sets), desc=f"fitting {model.name}", unit="set", disable=not progress)
+    bar = Progress(len(sets), f"fitting {model.name}", "set", enabled=progress)
     for (c, n_pad), idx in groups.items():
         spec = Spec(model, c, loss)
         size = max(n_dev, (_chunk_size(len(idx), chunk, fixed_chunk) + n_dev - 1) // n_dev * n_dev)
@@ -256,7 +227,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
             outs = batch_search(spec, group, datas, stacked, seed, max_steps, extra, sharding=sharding, on_device=dev,
                                 live=live)
             has_sigma = np.array([s.sigma is not None for s in group])
-            xs = _padded(np.stack([o.x for o in outs]), len(group))
+            xs = S.pad_sets(np.stack([o.x for o in outs]), len(group))
             summarize = _batched(summary_fn, spec, "summary")
             summ = summarize(live, xs, dev, has_sigma) if sharding is None else summarize.fn(
                 *jax.device_put((live, xs, stacked, has_sigma), sharding))
@@ -269,7 +240,7 @@ def fit_batch(sets: Sequence[SampleSet], model: str | Model, loss: str = "wls", 
                               starts, o.costs if len(o.costs) > 1 else (), batch=True, outcome=o,
                               errors=(sd[j], corr[j], (ev[j], vec[j]))) for j, (s, o) in enumerate(zip(group, outs))]
 
-        method = S._method(spec, None)
+        method = S.method_for(spec, None)
         for begin in range(0, len(idx), size):
             part = idx[begin:begin + size]
             # padded to a full chunk (the same compiled shape every time); each thread a part of the sets from

@@ -35,6 +35,12 @@ most conductors.  The search, in the order a fit runs it:
 
 Losses that are not affine in the model (``huber``, ``log``, ...) search with
 ``wls`` and polish under their own loss.
+
+One candidate step (:func:`candidates`) and one scan cost (:func:`scan_costs`)
+serve a single fit and a batch's chunk; after the first starts, one
+:class:`SearchState` carries the search (its ranked candidates, the starts
+solved, the decisions taken) through :func:`conclude`'s steps, the same for a
+single fit, each set of a batch and the profile path.
 """
 
 from __future__ import annotations
@@ -42,14 +48,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from .. import aot
+from ..errors import OptionError
 from ..samples import SampleSet
 from .problem import LINEAR_LOSSES, PACKED, Spec
 from .solution import RESULTS
-from .solvers import profile_fn, profile_outputs, scan_fn, solve_fn
+from .solvers import mapped_fn, profile_fn, profile_outputs, scan_fn, solve_fn
 from .starts import design, diffuse_floor, from_unit, refine, to_unit
 from .varpro import can_project, shared_basis, split
 
@@ -57,9 +65,9 @@ from .varpro import can_project, shared_basis, split
 GRID = {1: 48, 2: 16, 3: 8}
 HALTON = 512
 #: rows the scan sees: the brightest PEAK_ROWS and an even stride through the rest.  The scan is the largest part
-#: of a batch's compiled work: 1,024 -> 512 rows measured the chunk's scan 43-45 -> 22-23 ms (100 cook_torrance
-#: sets of 2,500 x 3), 512 -> 256 a 52-set part's 25-32 -> 15-17 ms, alternating, with the batch 90-96 -> 81-98 ms;
-#: each time the sweeps stayed right (default_fit.py 240/240, test_defaults full size 53/53)
+#: of a batch's compiled work and its time follows its rows (100 cook_torrance sets of 2,500 x 3, alternating):
+#: a chunk's scan takes 22-23 ms on 512 rows against 43-45 ms on 1,024, a 52-set part's 15-17 ms on 256 against
+#: 25-32 ms on 512; on 256 rows the sweeps are right (default_fit.py 240/240, test_defaults full size 53/53)
 SCAN_ROWS, PEAK_ROWS = 256, 128
 #: basins tried before escalating (the best and the best competitive other one), and further starts after
 FIRST, MORE = 2, 6
@@ -187,9 +195,13 @@ def _distinct(order: np.ndarray, unit: np.ndarray, k: int) -> list[int]:
     return taken
 
 
-def _costs(spec: Spec, cands: np.ndarray, rows: dict) -> np.ndarray:
-    """Scan costs (K, C), non-finite as inf."""
-    c = np.asarray(scan_fn(spec)(pad_candidates(spec, cands), rows))[: cands.shape[-2]]
+def scan_costs(spec: Spec, cands: np.ndarray, rows: dict, live: np.ndarray | None = None) -> np.ndarray:
+    """The scan's cost per channel of each candidate, non-finite as inf: (K, C) for candidates (K, P) on one
+    set's rows, or (B, K, C) for a chunk's per-set candidates (B, K, P) on its stacked rows, ``live`` (B,)
+    marking the sets that are not padding (the padding's costs are 0)."""
+    padded = pad_candidates(spec, cands)
+    c = scan_fn(spec)(padded, rows) if live is None else mapped_fn(scan_fn, spec, "scan")(live, padded, rows)
+    c = np.asarray(c)[..., : cands.shape[-2], :]
     return np.where(np.isfinite(c), c, np.inf)
 
 
@@ -206,6 +218,11 @@ def scan_width(spec: Spec) -> int:
     if sur.restarts is not None:
         n = max(n, len(sur.restarts(spec.layout.unflatten(spec.layout.default))) + 1)
     return n
+
+
+def pad_sets(a: np.ndarray, size: int) -> np.ndarray:
+    """``a`` (n, ...) padded to ``size`` rows with copies of its first: a chunk's padding sets."""
+    return a if len(a) == size else np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)])
 
 
 def pad_candidates(spec: Spec, cands: np.ndarray) -> np.ndarray:
@@ -251,7 +268,7 @@ def prepare(spec: Spec, d_host: dict, n_extra: int = 0, method: str | None = Non
     # solve, the longest compile, is queued before the scan: a surrogate's search then waits for its own two,
     # and the model's solve compiles while the surrogate's scan does (measured: beckmann_conductor's first run
     # 4.33-4.62 s against 4.62-4.84 s, alternating; cook_torrance and ward 0.1 s shorter)
-    solve_fn(spec, _method(spec, method), max_steps, continuation=False).prepare(np.zeros((1 + n_extra, p)),
+    solve_fn(spec, method_for(spec, method), max_steps, continuation=False).prepare(np.zeros((1 + n_extra, p)),
                                                                                 d_host)
     if n_cand:
         scan_fn(spec).prepare(np.zeros((n_cand, p)), rows)
@@ -315,15 +332,6 @@ def rank_grid(cands: np.ndarray, unit: np.ndarray, total: np.ndarray, spec: Spec
     return rank_grids(cands[None], unit, total[None], spec, idx)[0]
 
 
-def grid_candidates(spec: Spec, samples: SampleSet, d_host: dict, seed: int):
-    """Candidates over the shape parameters, best first, their unit coordinates, and which are local minima."""
-    rows = scan_rows(d_host)
-    cands, unit, idx = grid_base(spec, rows, seed)
-    if idx.size == 0:
-        return cands, unit, np.ones(1, bool)
-    return rank_grid(cands, unit, _costs(spec, cands, rows).sum(axis=1), spec, idx)
-
-
 def surrogate_spec(spec: Spec) -> Spec:
     return Spec(spec.model.surrogate.model, spec.n_channels, spec.loss if spec.loss in LINEAR_LOSSES else "wls")
 
@@ -352,9 +360,9 @@ def restart(spec: Spec, d_host: dict, x: np.ndarray) -> np.ndarray | None:
         return None
     both = np.concatenate([x[None], _flat_starts(spec, again(spec.layout.unflatten(x)))])
     rows = scan_rows(d_host)
-    per = _costs(spec, both, rows)
+    per = scan_costs(spec, both, rows)
     mixed = rank_surrogate(spec, both, per)[0][0]  # each channel: its own solution or a better conductor
-    mixed_cost = _costs(spec, np.concatenate([mixed[None], both[1:]]), rows)[0].sum()
+    mixed_cost = scan_costs(spec, np.concatenate([mixed[None], both[1:]]), rows)[0].sum()
     return mixed if mixed_cost < per[0].sum() * (1.0 - SAME) else None
 
 
@@ -373,13 +381,6 @@ def rank_surrogate(spec: Spec, cands: np.ndarray, per: np.ndarray):
     return cands, to_unit(layout, cands), np.ones(len(cands), bool)
 
 
-def surrogate_candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int, max_steps: int):
-    """Starts mapped from the surrogate's optimum: the per-channel best first, then the rest by cost."""
-    best = search(surrogate_spec(spec), samples, d_host, d, seed, max_steps)
-    cands = surrogate_starts(spec, best.x)
-    return rank_surrogate(spec, cands, _costs(spec, cands, scan_rows(d_host)))
-
-
 def wls_spec(spec: Spec) -> Spec | None:
     """The ``wls`` problem a loss that is not affine searches with, where variable projection applies to it."""
     if spec.loss in LINEAR_LOSSES:
@@ -388,39 +389,69 @@ def wls_spec(spec: Spec) -> Spec | None:
     return w if can_project(w) else None
 
 
-def candidates(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int, max_steps: int):
-    """Candidate starts, best first, with unit coordinates for telling basins apart and a mask of the
-    candidates that are local minima of the scan (the only ones worth a start of their own)."""
+def candidates(spec: Spec, host: dict, seed: int, searched: Callable[[Spec], list],
+               live: np.ndarray | None = None) -> list:
+    """The candidate starts of each set, best first: (candidates (K, P), their unit coordinates for telling
+    basins apart, a mask of those that are local minima of the scan: the only ones worth a start of their own).
+
+    One step for a single fit and a batch: ``host`` is one set's host data (``live`` None; a list of one) or a
+    chunk's, stacked along a leading axis (``live`` (B,): the sets that are not padding, a leading run; a list
+    per live set).  ``searched(other)`` is each set's search of another problem, the surrogate's or ``wls``
+    for a loss that is not affine (:func:`search`, or the batch's search of the chunk).  Starts mapped from a
+    surrogate's optimum come per-channel best first, then the rest by cost; a grid's are ranked by their scan
+    cost (:func:`rank_grids`).
+    """
+    stack = (lambda a: a[None]) if live is None else (lambda a: a)  # a single set as a chunk of one
+    n = 1 if live is None else int(live.sum())
     if spec.model.surrogate is not None:
-        return surrogate_candidates(spec, samples, d_host, d, seed, max_steps)
-    if wls_spec(spec) is not None:
-        best = search(wls_spec(spec), samples, d_host, d, seed, max_steps)
-        return best.x[None], to_unit(spec.layout, best.x)[None], np.ones(1, bool)
-    return grid_candidates(spec, samples, d_host, seed)
+        starts = [surrogate_starts(spec, o.x) for o in searched(surrogate_spec(spec))]
+        cands = starts[0] if live is None else pad_sets(np.stack(starts), len(live))
+        per = scan_costs(spec, cands, scan_rows(host), live)
+        return [rank_surrogate(spec, c, p) for c, p in zip(stack(cands)[:n], stack(per))]
+    w = wls_spec(spec)
+    if w is not None:
+        return [(o.x[None], to_unit(spec.layout, o.x)[None], np.ones(1, bool)) for o in searched(w)]
+    rows = scan_rows(host)
+    cands, unit, idx = grid_base(spec, rows, seed)
+    if idx.size == 0:
+        return [(c, unit, np.ones(1, bool)) for c in stack(cands)[:n]]
+    total = scan_costs(spec, cands, rows, live).sum(axis=-1)
+    return rank_grids(stack(cands)[:n], unit, stack(total)[:n], spec, idx)
 
 
-def _method(spec: Spec, method: str | None) -> str:
-    return method or ("varpro" if shared_basis(spec) else "lm")
+def method_for(spec: Spec, optimizer: str | None) -> str:
+    """The solver ``optimizer`` means for this problem (``auto``, or None, -> ``varpro`` or ``lm``).
+
+    ``auto`` projects where the basis is shared by all channels; with per-channel
+    parameters that are not affine (a conductor's eta and k) each channel has a
+    basis of its own, and LM over all parameters measured several times faster.
+    """
+    if optimizer is None or optimizer == "auto":
+        return "varpro" if shared_basis(spec) else "lm"
+    if optimizer == "varpro" and not can_project(spec):
+        raise OptionError("optimizer", f"optimizer 'varpro' needs a model with affine colour parameters and loss "
+                                       f"wls or cosine ('{spec.model.name}' with loss '{spec.loss}' has not)")
+    return optimizer
 
 
 def _solve(spec: Spec, starts: np.ndarray, d: dict, max_steps: int, method: str | None = None):
     # the search's starts are good: LM's continuation path (which makes up for a poor start) is not needed
-    sol = solve_fn(spec, _method(spec, method), max_steps, continuation=False)(starts, d)
+    sol = solve_fn(spec, method_for(spec, method), max_steps, continuation=False)(starts, d)
     cost = np.asarray(sol.cost, float)
     return np.asarray(sol.x), np.where(np.isfinite(cost), cost, np.inf), np.asarray(sol.steps), np.asarray(sol.result)
 
 
 #: shape dimensions whose grid (:data:`GRID`) is fine enough to be the whole search when the colours are
 #: projected: the scan is then the exact profile of the cost over the shape parameter, every basin at least a
-#: cell (1/48) wide holds a grid point, and its local minima are the basins worth a start.  Measured
-#: (``default_fit.py``): with 2 (a 16 x 16 grid) ward_gmd and mitsuba_roughconductor_beckmann's surrogate missed
-#: their optimum in 2 of 240 cases, both called converged (their excess was within the noise): 1 only
+#: cell (1/48) wide holds a grid point, and its local minima are the basins worth a start.  1 only: with 2
+#: (a 16 x 16 grid) ward_gmd and mitsuba_roughconductor_beckmann's surrogate miss their optimum in 2 of 240 cases
+#: of ``default_fit.py``, both called converged (their excess is within the noise)
 PROFILE_DIMS = (1,)
 
 
 def exact_profile(spec: Spec) -> bool:
     """Whether the search's candidates are a :data:`GRID` over the shape parameters with the affine colours
-    solved exactly at each point (:func:`grid_candidates` on a projected problem of :data:`PROFILE_DIMS`)."""
+    solved exactly at each point (:func:`candidates` of a projected problem of :data:`PROFILE_DIMS`)."""
     return (spec.model.surrogate is None and wls_spec(spec) is None and can_project(spec)
             and len(split(spec).theta_idx) in PROFILE_DIMS)
 
@@ -466,110 +497,194 @@ def _worth_a_second(noise: tuple[float, int] | None, cost: float) -> bool:
     return noise is None or _unexplained(noise, cost, sigmas=1.0)
 
 
-def conclude(spec: Spec, samples: SampleSet, d_host: dict, d: dict, cands, unit, minima, first, xs, costs, steps, results,
-             seed: int, max_steps: int, method: str | None) -> Outcome:
-    """From the first start's solution to the outcome: a second basin and further starts where needed.
+class Start(NamedTuple):
+    """One start solved: its solution, final cost (inf where not finite), steps and :class:`RESULTS` code."""
 
-    One start at a time (each its own compiled call: no lane waits for a slower one): first the model's
-    :func:`restart` from the solution while it lowers the cost; then the best competitive
+    x: np.ndarray
+    cost: float
+    steps: int
+    result: int
+
+
+@dataclasses.dataclass
+class SearchState:
+    """A search under way: the one object its steps read and change.
+
+    It holds the problem (``spec``, the data on the host for the decisions and the scans, ``d`` for the
+    solves), the scan's ranked candidates (``ranking``: (candidates, unit coordinates, local-minimum mask), or
+    a function making them, called where first needed), the starts solved in order, and the decisions taken:
+    the candidates started from, the restarts, whether the second basin won, whether the search escalated.
+    """
+
+    spec: Spec
+    samples: SampleSet
+    d_host: dict
+    d: dict
+    ranking: tuple | Callable[[], tuple]
+    tried: list  #: indices into the ranking of the candidates started from
+    seed: int = 0
+    max_steps: int = 200
+    method: str | None = None
+    solved: list = dataclasses.field(default_factory=list)  #: a :class:`Start` per start, in the order solved
+    restarts: int = 0  #: starts of the model's :func:`restart` solved
+    second_won: bool = False  #: the scan's second basin lowered the best cost
+    escalated: bool = False  #: the first starts were not conclusive
+    noise: tuple[float, int] | None = dataclasses.field(init=False)  #: :func:`_noise`'s, taken once
+
+    def __post_init__(self):
+        self.noise = _noise(self.spec, self.samples)
+
+    @functools.cached_property
+    def ranked(self) -> tuple:
+        return self.ranking() if callable(self.ranking) else self.ranking
+
+    @property
+    def basins(self) -> np.ndarray:
+        """The ranking's best candidate and its competitive local minima: one start each at most."""
+        return np.concatenate([[0], np.flatnonzero(self.ranked[2])])
+
+    @property
+    def costs(self) -> list:
+        return [s.cost for s in self.solved]
+
+    @property
+    def cost(self) -> float:
+        """The best cost so far (every cost is finite or inf)."""
+        return float(min(self.costs))
+
+    @property
+    def best(self) -> Start:
+        return self.solved[int(np.argmin(self.costs))]
+
+    def add(self, xs, costs, steps, results) -> None:
+        """Starts solved together (one compiled call), in order."""
+        self.solved.extend(Start(*s) for s in zip(xs, costs, steps, results))
+
+    def run(self, x0: np.ndarray) -> bool:
+        """Solve from ``x0`` (its own compiled call: no lane waits for a slower one); whether that lowered the
+        best cost."""
+        before = self.cost
+        self.add(*_solve(self.spec, x0[None], self.d, self.max_steps, self.method))
+        return self.solved[-1].cost < before * (1.0 - SAME)
+
+    def settled(self) -> bool:
+        """Whether the best cost is finite and its start ended with a convergence test passed."""
+        return math.isfinite(self.cost) and bool(RESULTS(int(self.best.result)).converged)
+
+    def explained(self) -> bool:
+        """Whether the best cost is within the data's noise (:func:`_unexplained`; always, without sigmas)."""
+        return not _unexplained(self.noise, self.cost)
+
+    def found_twice(self) -> bool:
+        """Whether two starts reached the best cost, a finite one."""
+        c = np.asarray(self.costs)
+        return bool(np.isfinite(c.min()) and np.sum(c <= c.min() * (1.0 + SAME) + 1e-300) >= 2)
+
+    def inconclusive(self) -> bool:
+        """Whether the first starts leave the search open: the sigmas say the best does not explain the data,
+        the second basin won, or the best is not finite or stalled."""
+        return not self.explained() or self.second_won or not self.settled()
+
+    def untried(self, order: np.ndarray) -> list[int]:
+        """Up to :data:`MORE` candidates of ``order`` distinct from each other and from those tried."""
+        return [i for i in _distinct(order, self.ranked[1], len(self.tried) + MORE) if i not in self.tried][:MORE]
+
+    def fill(self, k: int) -> np.ndarray:
+        """``k`` space-filling starts over the whole box (k, P)."""
+        return from_unit(self.spec.layout, design(k, self.spec.layout.size, self.seed + 7))
+
+    def outcome(self) -> Outcome:
+        """The best start, every start's cost, and how many reached the best."""
+        xs, steps, results = (np.asarray([getattr(s, f) for s in self.solved]) for f in ("x", "steps", "result"))
+        costs = np.where(np.isfinite(self.costs), np.asarray(self.costs, float), np.inf)
+        best = int(np.argmin(costs))
+        finite = bool(np.isfinite(costs[best]))
+        found = int(np.sum(costs <= costs[best] * (1.0 + SAME) + 1e-300)) if finite else 0
+        return Outcome(xs[best], float(costs[best]), int(steps.sum()),
+                       int(results[best]) if finite else int(RESULTS.NONFINITE), tuple(float(c) for c in costs),
+                       found, self.escalated)
+
+
+def _restarts(state: SearchState) -> None:
+    """The model's :func:`restart` from the best solution (a conductor's other conductors of the same f0 at
+    the solved lobe), while it lowers the cost, :data:`RESTARTS` rounds at most."""
+    for _ in range(RESTARTS):
+        x0 = restart(state.spec, state.d_host, state.best.x)
+        if x0 is None:
+            return
+        state.restarts += 1
+        if not state.run(x0):
+            return
+
+
+def _second_basin(state: SearchState) -> None:
+    """A start from the best competitive second local minimum of the scan, where :func:`_worth_a_second`."""
+    if not _worth_a_second(state.noise, state.cost):
+        return
+    second = [i for i in _distinct(state.basins, state.ranked[1], FIRST) if i not in state.tried]
+    if second:
+        state.tried.append(second[0])
+        state.second_won = state.run(state.ranked[0][second[0]])
+
+
+def _multi_start(state: SearchState, pool: np.ndarray, always: int) -> None:
+    """Solve ``pool`` in order: its first ``always`` starts, the rest (space-filling starts) only while the
+    data stay unexplained and fewer than :data:`PATIENCE` in a row failed to lower the best cost; done as soon
+    as the best cost is found twice, settled, and explains the data.
+
+    The space-filling starts are for data still unexplained (or nothing finite or settled): a model that
+    cannot fit the data (real data and a model that differs) is not searched on for a false minimum that is
+    not there.
+    """
+    stale = 0  # space-filling starts in a row that did not lower the best cost
+    for j, x0 in enumerate(pool):
+        if j >= always and state.settled() and (state.explained() or stale >= PATIENCE):
+            return
+        lowered = state.run(x0)
+        stale = stale + 1 if j >= always and not lowered else 0
+        if state.found_twice() and state.explained() and state.settled():
+            return
+
+
+def _escalate(state: SearchState) -> None:
+    """Up to :data:`MORE` further distinct candidates of the scan, then space-filling starts."""
+    state.escalated = True
+    cands = state.ranked[0]
+    if exact_profile(state.spec):
+        # the scan saw every basin a cell wide: each of its other competitive local minima gets a start,
+        # and space-filling starts only where nothing finite or settled came of them
+        _multi_start(state, cands[state.untried(state.basins)], MORE)
+        if not state.settled():
+            _multi_start(state, state.fill(FILL), 0)
+    else:
+        # any candidate of the scan, then space-filling starts over the whole box: they serve where the
+        # scan's candidates all lie in wrong basins (the sigmas still say unexplained) or too few are distinct
+        more = state.untried(np.arange(len(cands)))
+        _multi_start(state, np.concatenate([cands[more], state.fill(FILL + MORE - len(more))]), MORE)
+
+
+def conclude(state: SearchState) -> Outcome:
+    """From the first starts' solutions to the outcome: further starts where needed, one at a time.
+
+    First the model's :func:`restart` from the solution while it lowers the cost; then the best competitive
     second local minimum of the scan where :func:`_worth_a_second`; then, where the data's sigmas say the best
     is not explained by the noise (3 standard deviations), or the second start won, or the best start stalled
-    (no convergence test passed), or nothing is finite, up
-    to :data:`MORE` distinct candidates and space-filling starts, stopping as soon as the best cost has been
-    reached by two starts, converged, and explains the data: an adaptive multi-start.  ``cands`` may be a
-    function returning (cands, unit, minima) (:func:`search_profile`: the scan's ranking, made on the host only
-    where a second start is considered).
+    (no convergence test passed), or nothing is finite, up to :data:`MORE` distinct candidates and
+    space-filling starts, ending as soon as the best cost has been reached by two starts, converged, and
+    explains the data: an adaptive multi-start.
     """
-    xs, costs, steps, results = list(xs), list(costs), list(steps), list(results)
-    ranked: list = []
-    noise = _noise(spec, samples)
-
-    def ranking():  # cands may be a function giving (cands, unit, minima): called only where they are needed
-        if not ranked:
-            ranked.append(cands() if callable(cands) else (cands, unit, minima))
-        return ranked[0]
-
-    def run(x0):
-        x2, c2, s2, r2 = _solve(spec, x0[None], d, max_steps, method)
-        xs.append(x2[0])
-        costs.append(c2[0])
-        steps.append(s2[0])
-        results.append(r2[0])
-
-    def settled() -> bool:  # the best start ended with a convergence test passed
-        return bool(RESULTS(int(results[int(np.argmin(costs))])).converged)
-
-    for _ in range(RESTARTS):  # a conductor's other conductors of the same f0 at the solved lobe
-        x0 = restart(spec, d_host, xs[int(np.argmin(costs))])
-        if x0 is None:
-            break
-        before = min(costs)
-        run(x0)
-        if not costs[-1] < before * (1.0 - SAME):
-            break
-    tried = list(first)
-    second_won = False
-    if _worth_a_second(noise, min(costs)):
-        cands, unit, minima = ranking()
-        second = [i for i in _distinct(np.concatenate([[0], np.flatnonzero(minima)]), unit, FIRST) if i not in tried]
-        if second:
-            before = min(costs)
-            run(cands[second[0]])
-            tried.append(second[0])
-            second_won = costs[-1] < before * (1.0 - SAME)
-
-    def escalate(pool, n_more: int) -> None:
-        """Solve ``pool`` in order: its first ``n_more`` always, the rest (space-filling starts) only while the
-        data stay unexplained and fewer than PATIENCE in a row failed to lower the best cost."""
-        stale = 0  # space-filling starts in a row that did not lower the best cost
-        for j, x0 in enumerate(pool):  # every cost is finite or inf (_solve): min() is the best
-            b = min(costs)
-            if j >= n_more and np.isfinite(b) and settled() and \
-                    (not _unexplained(noise, b) or stale >= PATIENCE):
-                # the space-filling starts are for data still unexplained (or nothing finite or settled), and
-                # stop after PATIENCE in a row found nothing lower: a model that cannot fit the data (real data
-                # and a model that differs) is not searched on for a false minimum that is not there
-                return
-            run(x0)
-            stale = stale + 1 if j >= n_more and not costs[-1] < b * (1.0 - SAME) else 0
-            c = np.asarray(costs)
-            b = float(c.min())
-            if np.isfinite(b) and np.sum(c <= b * (1.0 + SAME) + 1e-300) >= 2 and \
-                    not _unexplained(noise, b) and settled():
-                return  # the best cost found twice, and the data explained: enough
-
-    best = float(min(costs))
-    escalated = False
-    if _unexplained(noise, best) or second_won or not np.isfinite(best) or not settled():
-        escalated = True
-        cands, unit, minima = ranking()
-        if exact_profile(spec):
-            # the scan saw every basin a cell wide: each of its other competitive local minima gets a start,
-            # and space-filling starts only where nothing finite or settled came of them
-            at = np.concatenate([[0], np.flatnonzero(minima)])
-            escalate(cands[[i for i in _distinct(at, unit, len(tried) + MORE) if i not in tried][:MORE]], MORE)
-            if not (np.isfinite(min(costs)) and settled()):
-                escalate(from_unit(spec.layout, design(FILL, spec.layout.size, seed + 7)), 0)
-        else:
-            more = [i for i in _distinct(np.arange(len(cands)), unit, len(tried) + MORE) if i not in tried][:MORE]
-            # then space-filling starts over the whole box: used where the scan's candidates all lie in wrong
-            # basins (the sigmas still say unexplained) or too few are distinct
-            fill = from_unit(spec.layout, design(FILL + MORE - len(more), spec.layout.size, seed + 7))
-            escalate(np.concatenate([cands[more], fill]), MORE)
-    xs, costs = np.asarray(xs), np.where(np.isfinite(costs), np.asarray(costs, float), np.inf)
-    steps, results = np.asarray(steps), np.asarray(results)
-    best = int(np.argmin(costs))
-    found = int(np.sum(costs <= costs[best] * (1.0 + SAME) + 1e-300)) if np.isfinite(costs[best]) else 0
-    return Outcome(xs[best], float(costs[best]), int(steps.sum()),
-                   int(results[best]) if np.isfinite(costs[best]) else int(RESULTS.NONFINITE),
-                   tuple(float(c) for c in costs), found, escalated)
+    _restarts(state)
+    _second_basin(state)
+    if state.inconclusive():
+        _escalate(state)
+    return state.outcome()
 
 
 def profile_path(spec: Spec, method: str | None, n_extra: int = 0) -> bool:
     """Whether a default fit runs :func:`search_profile`: an exact profile (:func:`exact_profile`) solved by
     variable projection from the scan's best point alone (no starts of the user's).  Its scan, solve and
-    summary are one compiled call: the host's work between three calls was a third of a warm fit."""
-    return exact_profile(spec) and _method(spec, method) == "varpro" and not n_extra
+    summary are one compiled call: the host's work between three separate calls is a third of a warm fit."""
+    return exact_profile(spec) and method_for(spec, method) == "varpro" and not n_extra
 
 
 @functools.lru_cache(maxsize=None)
@@ -591,9 +706,9 @@ def search_profile(spec: Spec, samples: SampleSet, d_host: dict, packed: np.ndar
     (a further start, rare, takes the host's arrays ``d_host``; ``packed``: :func:`~.problem.prepare_data`'s).
 
     Returns the outcome and the summary at its solution, or None where a further start won (the caller then
-    takes the summary at that one).  Measured on cook_torrance, 10,000 x 3 (``benchmarks/fit_speed.py``): the
-    search's host work between its three compiled calls (the rows and their copy, the grid, the ranking) was
-    a third of a warm fit; putting eleven arrays on the device and taking a dozen results back, a sixth.
+    takes the summary at that one).  Measured on cook_torrance, 10,000 x 3 (``benchmarks/fit_speed.py``): as
+    three compiled calls, the search's host work between them (the rows and their copy, the grid, the ranking)
+    is a third of a warm fit; putting eleven arrays on the device and taking a dozen results back, a sixth.
     """
     rows = scan_index(d_host)
     if rows is None:
@@ -609,8 +724,9 @@ def search_profile(spec: Spec, samples: SampleSet, d_host: dict, packed: np.ndar
         cands, unit, idx = grid_base(spec, scan_rows(d_host), seed)
         return rank_grid(cands, unit, costs.sum(axis=1), spec, idx)
 
-    outcome = conclude(spec, samples, d_host, d_host, ranking, None, None, [0], [x], [cost], [steps], [result],
-                       seed, max_steps, "varpro")
+    state = SearchState(spec, samples, d_host, d_host, ranking, [0], seed, max_steps, "varpro")
+    state.add([x], [cost], [steps], [result])
+    outcome = conclude(state)
     return outcome, (summ if len(outcome.costs) == 1 else None)
 
 
@@ -621,8 +737,8 @@ def search(spec: Spec, samples: SampleSet, d_host: dict, d: dict, seed: int = 0,
     ``extra`` (S, P) are further starts to solve with the first ones (a user's
     multi-start); ``method`` is the solver (``varpro`` where it applies, else ``lm``).
     """
-    cands, unit, minima = candidates(spec, samples, d_host, d, seed, max_steps)
-    starts, first = first_starts(cands, unit, minima, extra)
-    xs, costs, steps, results = _solve(spec, starts, d, max_steps, method)
-    return conclude(spec, samples, d_host, d, cands, unit, minima, first, xs, costs, steps, results, seed, max_steps,
-                    method)
+    (ranked,) = candidates(spec, d_host, seed, lambda other: [search(other, samples, d_host, d, seed, max_steps)])
+    starts, first = first_starts(*ranked, extra)
+    state = SearchState(spec, samples, d_host, d, ranked, first, seed, max_steps, method)
+    state.add(*_solve(spec, starts, d, max_steps, method))
+    return conclude(state)
