@@ -152,9 +152,9 @@ def _digest(*parts: str) -> str:
 @functools.lru_cache(maxsize=1)
 def export_key() -> str:
     """What an exported module depends on: the jax and jaxlib versions, float64 mode and brdffit's source."""
-    import jaxlib
+    from importlib.metadata import version
 
-    return _digest(jax.__version__, jaxlib.__version__, str(jax.config.jax_enable_x64))
+    return _digest(jax.__version__, version("jaxlib"), str(jax.config.jax_enable_x64))
 
 
 def exports_folder() -> str | None:

@@ -46,7 +46,7 @@ def _cache_hits(stderr):
 
 
 def _export_folder(cache):
-    (sub,) = (cache / "exported").iterdir()
+    (sub,) = (p for p in (cache / "exported").iterdir() if p.is_dir())
     return sub
 
 
