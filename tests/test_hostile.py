@@ -586,12 +586,12 @@ def test_masked_bins_are_not_counted_as_samples():
 def test_an_obj_with_a_byte_order_mark_keeps_its_first_vertex(tmp_path):
     from brdffit.render.scene import load_obj
 
-    body = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"
+    body = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvn 0 0 1\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
     (tmp_path / "plain.obj").write_bytes(body)
     (tmp_path / "bom.obj").write_bytes(b"\xef\xbb\xbf" + body)
     plain, bom = load_obj(tmp_path / "plain.obj"), load_obj(tmp_path / "bom.obj")
     assert np.array_equal(plain.vertices, bom.vertices) and np.array_equal(plain.faces, bom.faces)
-    assert len(bom.vertices) == 4
+    assert len(bom.vertices) == 4 and np.array_equal(bom.vertices[0], [0, 0, 0])
 
 
 @pytest.mark.parametrize("grey, srgb", [(True, False), (False, True)])
