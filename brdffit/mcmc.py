@@ -202,7 +202,9 @@ class _Problem:
             self.s0 = jnp.asarray(math.sqrt(max(r @ r, 1e-300) / max(int(self.n_used) - self.layout.size, 1)))
         self.fn = _logprob_fn(self.spec, noise_scale, likelihood, self.kinds)
         self._calls = {}
-        self.labels = self.layout.labels + ((LOG_NOISE,) if noise_scale else ())
+        # labelled by the samples' channel names (albedo[r], not albedo[0]): plots and ArviZ show these
+        named = Layout(model, samples.n_channels, tuple(samples.channels)).labels
+        self.labels = named + ((LOG_NOISE,) if noise_scale else ())
         self.n_dim = len(self.labels)
         self.stderr = np.sqrt(np.abs(np.diagonal(np.asarray(fit_result.cov, float))))  # nan at a bound
 

@@ -9,7 +9,7 @@ import pytest
 from brdffit import fitting, mcmc, synth
 from brdffit.errors import BrdfError
 
-from conftest import run_cli
+from conftest import ROOT, run_cli
 
 NOISE = synth.Instrument(gain=0.02, floor=0.002)
 
@@ -187,3 +187,13 @@ def test_benchmark(one):
     s, r, _ = one
     b = mcmc.logprob_benchmark(s, r, walkers=16, repeat=3)
     assert b["vectorized"] > 0 and b["per_walker"] > 0 and b["model_only"] > 0
+
+
+def test_posterior_labels_name_the_channels():
+    """Corner plots and ArviZ read the chain's labels: a colour parameter is labelled by its channel's name."""
+    from brdffit import fitting, io, mcmc
+
+    s = io.load_samples(os.path.join(ROOT, "data_synthetic", "matte_clay.csv"))
+    post = mcmc.sample(s, fitting.fit(s, "lambert"), steps=40, progress=False)
+    assert s.channels == ("r", "g", "b")
+    assert post.chain.labels == ("albedo[r]", "albedo[g]", "albedo[b]"), post.chain.labels
