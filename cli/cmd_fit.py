@@ -13,7 +13,8 @@ def add_parser(sub):
                    help="model name, a sum such as lambert+ggx, a comma list, or 'all'; repeatable, every one is "
                    "fitted (default cook_torrance)")
     p.add_argument("--optimizer", default="auto", help="solver: auto, varpro, lm, optimistix-lm|dogleg|gn|bfgs, "
-                   "jaxopt-lbfgsb, nlopt-lbfgs|slsqp|bobyqa|crs2|isres|mlsl|direct, scipy-trf (default auto)")
+                   "jaxopt-lbfgsb, nlopt-lbfgs|slsqp|bobyqa|crs2|isres|mlsl|direct, scipy-trf (default auto: "
+                   "varpro where the model's colours enter linearly, else lm, after the global search)")
     p.add_argument("--loss", default="wls", help="wls, cosine, log, cbrt, huber, cauchy (default wls)")
     p.add_argument("--loss-scale", type=float, default=None, help="scale of the robust losses")
     p.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (space-filling design)")
@@ -29,7 +30,8 @@ def add_parser(sub):
     p.add_argument("--merl-positions", choices=("centre", "edge"), default="centre",
                    help="where a MERL bin's sample lies: the bin's centre (default) or its lower edge")
     p.add_argument("--no-weights", action="store_true", help="ignore solid-angle weights of a MERL grid")
-    p.add_argument("--output", "-o", help="FIT.json (a folder for a batch)")
+    p.add_argument("--output", "-o", help="FIT.json (a folder for a batch); without it the fit is printed and "
+                   "nothing is written")
     p.add_argument("--mcmc", action="store_true", help="sample the posterior with emcee after the fit")
     p.add_argument("--walkers", type=int, default=None, help="MCMC walkers (default: 4 x parameters, even)")
     p.add_argument("--steps", type=int, default=None, help="MCMC steps per walker (default: until the chain is 50 "

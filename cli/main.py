@@ -27,6 +27,19 @@ COMMANDS = {
 }
 
 
+EXAMPLES = """examples:
+  brdffit models                                           every model, its parameters and citation
+  brdffit fit data_synthetic/red_plastic.csv --model cook_torrance,ggx -o fit.json
+  brdffit render fit.json --compare -o preview.png         the fitted models side by side
+  brdffit fit data_synthetic/matte_clay.csv --model oren_nayar --mcmc -o clay.json
+  brdffit plot clay.json --kind corner -o corner.png
+  brdffit export fit.json --format gltf -o material.glb    also mitsuba, mtlx, arviz
+  brdffit generate --model ggx --geometry gonio -o scan.csv
+  brdffit plan scan.csv --model ggx --instrument data_synthetic/instruments/gonio.json -n 8 -o next.csv
+
+'brdffit COMMAND --help' describes each command and its options."""
+
+
 class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line and exit with status 2."""
 
@@ -35,7 +48,8 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> Parser:
-    parser = Parser(prog="brdffit", description="Fit, sample and preview analytic BRDF models.")
+    parser = Parser(prog="brdffit", description="Fit, sample and preview analytic BRDF models.",
+                    formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXAMPLES)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for modname in dict.fromkeys(COMMANDS.values()):

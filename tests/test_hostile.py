@@ -737,3 +737,10 @@ def test_generate_checks_its_truth_file_before_the_work_and_writes_both_or_neith
         synth.write_generated(tmp_path / "y.csv", s, truth)
     monkeypatch.undo()
     assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_the_help_shows_examples_and_says_what_auto_picks_and_what_is_written():
+    top = run_cli("--help")
+    assert top.returncode == 0 and "examples:" in top.stdout and "brdffit fit " in top.stdout
+    fit = " ".join(run_cli("fit", "--help").stdout.split())
+    assert "default auto: varpro where" in fit and "nothing is written" in fit
