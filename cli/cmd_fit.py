@@ -155,6 +155,8 @@ def run(args):
     if os.path.isdir(args.file):
         return _batch(args, models)
     output_file(args.output, (".json",), "-o", required=False)  # before any work
+    if args.mcmc and args.output:  # and its sidecar: the chain is written beside the fit, after minutes of work
+        output_file(results.chain_path_for(args.output), (".npz",), "-o (its MCMC chain)")
     if args.mcmc:
         from brdffit import mcmc
 

@@ -744,3 +744,10 @@ def test_the_help_shows_examples_and_says_what_auto_picks_and_what_is_written():
     assert top.returncode == 0 and "examples:" in top.stdout and "brdffit fit " in top.stdout
     fit = " ".join(run_cli("fit", "--help").stdout.split())
     assert "default auto: varpro where" in fit and "nothing is written" in fit
+
+
+def test_an_mcmc_chain_that_cannot_be_written_is_found_before_the_work(tmp_path):
+    os.mkfifo(tmp_path / "fit.chain.npz")  # the chain's name is taken by something no file may replace
+    r = run_cli("fit", CSV, "--model", "lambert", "--mcmc", "-o", tmp_path / "fit.json", timeout=120)
+    _one_line_error(r, "fit.chain.npz", "is a FIFO")
+    assert "model lambert" not in r.stdout and sorted(os.listdir(tmp_path)) == ["fit.chain.npz"]
