@@ -39,12 +39,13 @@ def special(path: str | os.PathLike) -> str | None:
     return next((name for test, name in _KINDS if test(mode)), None)
 
 
-def check_input(path: str | os.PathLike, what: str = "file") -> None:
-    """Refuse, before opening it, an input that is not a regular file: reading a FIFO would wait forever for a
-    writer, a device would never end."""
+def check_input(path: str | os.PathLike, what: str = "a file", error: type = BrdfError, folders: bool = False) -> None:
+    """Refuse, before opening it, an input that is not a regular file (``what``: "a sample file"): reading a
+    FIFO would wait forever for a writer, a device would never end.  ``folders`` leaves a folder to the caller's
+    own message; ``error`` is the exception raised."""
     kind = special(path)
-    if kind is not None:
-        raise BrdfError(f"{os.fspath(path)}: is {kind}, not a {what}")
+    if kind is not None and not (folders and kind == "a folder"):
+        raise error(f"{os.fspath(path)}: is {kind}, not {what}")
 
 
 def _device(path: Path) -> bool:
@@ -67,23 +68,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     OpenEXR).  The temporary name ends with the destination's suffix, so that a
     writer choosing its format by extension chooses the right one.
     """
-    path = Path(path)
-    check_output(path)
-    if _device(path):  # written through: a device is not a file to replace
-        yield path
-        return
-    _remove_stale(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
+    with atomic_paths(path) as (tmp,):
         yield tmp
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
 
 
 def _alive(pid: int) -> bool:
@@ -124,8 +110,8 @@ def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
         done: list[Path] = []
         try:
             for tmp, path in zip(temps, paths):
-                if tmp != Path(path):  # a device is written through
-                    os.chmod(tmp, 0o666 & ~_UMASK)
+                if tmp != Path(path):  # a device is written through, not replaced
+                    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
                     os.replace(tmp, path)
                     done.append(Path(path))
         except BaseException:

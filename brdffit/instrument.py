@@ -40,7 +40,7 @@ import numpy as np
 
 from .angles import inplane as inplane_mask
 from .angles import to_dirs
-from .atomic import special
+from .atomic import check_input
 from .errors import BrdfError
 
 AXES = ("theta_i", "phi_i", "theta_o", "phi_o")
@@ -171,9 +171,7 @@ def load_instrument(path: str | os.PathLike | Mapping) -> Instrument:
     if isinstance(path, Mapping):
         return from_dict(path, "instrument")
     name = os.fspath(path)
-    kind = special(name)
-    if kind not in (None, "a folder"):
-        raise InstrumentError(f"{name}: is {kind}, not an instrument file")
+    check_input(name, "an instrument file", InstrumentError, folders=True)
     try:
         with open(name, encoding="utf-8") as f:
             text = f.read()

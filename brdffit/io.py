@@ -489,7 +489,7 @@ def load_samples(path, radians: bool | None = None, positions: str = "centre", c
     """
     fmt = FORMATS.get(Path(path).suffix.lower())
     if fmt is not None:
-        check_input(path, "sample file")
+        check_input(path, "a sample file")
     if fmt == "csv":
         return read_csv(path, radians=bool(radians), channels=channels)
     if fmt == "merl":

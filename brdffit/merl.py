@@ -231,22 +231,21 @@ def _merl_table(samples: SampleSet, binned: bool) -> np.ndarray:
 def _check_on_grid(samples: SampleSet, idx: np.ndarray) -> None:
     """Refuse samples that a MERL file cannot give back as they are: each must sit at its bin's centre or
     lower edge (phi_h = 0, as :func:`read_merl` places it), one sample a bin."""
-    off = None
+    firsts = []
     for positions in ("centre", "edge"):
         wi, wo = _merl_grid(positions)
         bad = ~(np.all(np.abs(samples.wi - wi[idx]) < 1e-9, axis=1) & np.all(np.abs(samples.wo - wo[idx]) < 1e-9,
                                                                                axis=1))
         if not bad.any():
-            off = None
             break
-        off = int(np.argmax(bad)) if off is None else min(off, int(np.argmax(bad)))
-    if off is not None:
-        raise BrdfError(f"write_merl: sample {off + 1} is not at a MERL bin's position (MERL keeps values on its own "
-                        "90 x 90 x 180 grid, and reading it back would move the samples): write CSV to keep "
+        firsts.append(int(np.argmax(bad)))
+    else:
+        raise BrdfError(f"write_merl: sample {min(firsts) + 1} is not at a MERL bin's position (MERL keeps values on "
+                        "its own 90 x 90 x 180 grid, and reading it back would move the samples): write CSV to keep "
                         "them, or bin them (binned=True)")
     _, first, counts = np.unique(idx, return_index=True, return_counts=True)
     if (counts > 1).any():
-        k = int(np.sort(first[counts > 1])[0])
+        k = int(first[counts > 1].min())
         raise BrdfError(f"write_merl: sample {k + 1} shares its MERL bin with another (a bin holds one value): "
                         "write CSV to keep both, or average them (binned=True)")
 

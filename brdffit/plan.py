@@ -54,6 +54,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 from .errors import BrdfError, OptionError
+from .fitting.linalg import cho_solve_rows, cholesky
 from .instrument import directions, load_instrument
 from .models import Model, get_model
 from .params import Layout
@@ -264,34 +265,8 @@ def _jacobian_fn(spec):
     return jax.jit(jax.vmap(one, in_axes=(0, None)))
 
 
-def _chol(m) -> list:
-    """The lower Cholesky factor of C x C matrices m (..., C, C), C small and static, as a nested list of
-    arrays (...): elementwise arithmetic over every candidate and draw at once (as :mod:`.fitting.linalg`)."""
-    from .fitting.linalg import PIVOT
-
-    c = m.shape[-1]
-    low = [[None] * c for _ in range(c)]
-    for i in range(c):
-        for j in range(i + 1):
-            v = m[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))
-            low[i][j] = jnp.sqrt(jnp.maximum(v, PIVOT)) if i == j else v / low[j][j]
-    return low
-
-
 def _logdet(low) -> jnp.ndarray:
     return 2.0 * sum(jnp.log(low[i][i]) for i in range(len(low)))
-
-
-def _solve(low, b: list) -> list:
-    """Solve (L L') x = b, b one column given as a list of C arrays (...)."""
-    c = len(low)
-    y = []
-    for i in range(c):
-        y.append((b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
-    x = [None] * c
-    for i in reversed(range(c)):
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, c))) / low[i][i]
-    return x
 
 
 def _gram(u, v):
@@ -304,14 +279,14 @@ def gains(mm, kind: str, mm_c=None, e=None):
     """The expected gain of each position from its M = I + S Sigma S' (..., C, C) (module docstring): ``d``
     1/2 log det M; ``ds`` that less 1/2 log det of ``mm_c``, M under the covariance given the goal's
     parameters; ``appearance`` tr(M^-1 B A B') from E = S Sigma R' (``e``, (..., C, P)), A = R'R."""
-    low = _chol(mm)
+    low = cholesky(mm)
     if kind == "d":
         return 0.5 * _logdet(low)
     if kind == "ds":
-        return 0.5 * (_logdet(low) - _logdet(_chol(mm_c)))
+        return 0.5 * (_logdet(low) - _logdet(cholesky(mm_c)))
     q = _gram(e, e)  # B A B'
     c = q.shape[-1]
-    return sum(_solve(low, [q[..., i, d] for i in range(c)])[d] for d in range(c))
+    return sum(cho_solve_rows(low, [q[..., i, d] for i in range(c)])[d] for d in range(c))
 
 
 def _init(s, sig, sig_c, r, kind):

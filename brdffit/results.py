@@ -341,8 +341,7 @@ def _unique(pairs):
 def read_json(path) -> Any:
     """A fit file's JSON: each key once per object, nested to a sane depth, else a one-line FitFileError."""
     src = os.fspath(path)
-    if atomic.special(src) not in (None, "a folder"):
-        raise FitFileError(f"{src}: is {atomic.special(src)}, not a fit file")
+    atomic.check_input(src, "a fit file", FitFileError, folders=True)
     try:
         with open(src, encoding="utf-8") as fh:
             return json.load(fh, object_pairs_hook=_unique)

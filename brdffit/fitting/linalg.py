@@ -21,18 +21,24 @@ PIVOT = 1e-300
 
 
 def cholesky(a):
-    """Lower Cholesky factor of a small SPD matrix (K x K, K static), as nested lists of scalars."""
+    """Lower Cholesky factor of small SPD matrices (..., K, K; K static), as nested lists of arrays (...):
+    elementwise arithmetic, so that a stack of matrices (every candidate and draw of a plan) is one pass."""
     k = a.shape[-1]
     chol = [[None] * k for _ in range(k)]
     for i in range(k):
         for j in range(i + 1):
-            v = a[i, j] - sum(chol[i][m] * chol[j][m] for m in range(j))
+            v = a[..., i, j] - sum(chol[i][m] * chol[j][m] for m in range(j))
             chol[i][j] = jnp.sqrt(jnp.maximum(v, PIVOT)) if i == j else v / chol[j][j]
     return chol
 
 
 def cho_solve(chol, b):
     """Solve (L L') x = b with the factor of :func:`cholesky`."""
+    return jnp.stack(cho_solve_rows(chol, b))
+
+
+def cho_solve_rows(chol, b) -> list:
+    """:func:`cho_solve` with ``b`` and the solution as lists of K arrays (...), for stacked factors."""
     k = len(chol)
     y = []
     for i in range(k):
@@ -40,7 +46,7 @@ def cho_solve(chol, b):
     x = [None] * k
     for i in reversed(range(k)):
         x[i] = (y[i] - sum(chol[m][i] * x[m] for m in range(i + 1, k))) / chol[i][i]
-    return jnp.stack(x)
+    return x
 
 
 def _gauss_jordan(a, b):

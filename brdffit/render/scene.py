@@ -25,7 +25,7 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from ..atomic import special, write_text
+from ..atomic import check_input, write_text
 from ..errors import BrdfError
 
 
@@ -179,8 +179,7 @@ def load_texture(path: str | os.PathLike, srgb: bool = True, grey: bool = False,
     path = os.fspath(path)
     if not path.lower().endswith(_TEXTURE_SUFFIXES):
         raise BrdfError(f"{path}: texture must be PNG, JPEG, BMP or TGA")
-    if special(path) is not None:
-        raise BrdfError(f"{path}: is {special(path)}, not a texture file")
+    check_input(path, "a texture file")
     bomb = Image.MAX_IMAGE_PIXELS
     try:
         Image.MAX_IMAGE_PIXELS = None  # the size is judged here, by the memory it needs, before decoding
@@ -447,8 +446,7 @@ def load_obj(path: str | os.PathLike) -> Mesh:
     Normals and UVs are used only when every face corner has them.
     """
     path = os.fspath(path)
-    if special(path) not in (None, "a folder"):
-        raise BrdfError(f"{path}: is {special(path)}, not an OBJ file")
+    check_input(path, "an OBJ file", folders=True)
     try:
         with open(path, "rb") as fh:
             data = fh.read()
